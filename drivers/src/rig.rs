@@ -1,0 +1,86 @@
+//! One DMD, one pulser and one detector: the unit every acquisition drives.
+
+use crate::describe::DeviceInfo;
+use crate::detector::BucketDetector;
+use crate::dmd::Dmd;
+use crate::pulser::Pulser;
+use serde::Serialize;
+use std::time::{Duration, SystemTime};
+
+/// The devices of one rig, behind their traits so that real, emulated and simulated backends mix.
+pub struct Rig {
+    /// The micromirror device.
+    pub dmd: Box<dyn Dmd>,
+    /// The pulse generator that fires the laser.
+    pub pulser: Box<dyn Pulser>,
+    /// The time-resolved bucket detector.
+    pub detector: Box<dyn BucketDetector>,
+}
+
+/// What a make-safe achieved, for the run's record.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SafetyReport {
+    /// The pulser confirmed it is disarmed (no emission possible).
+    pub laser_disarmed: bool,
+    /// The DMD confirmed it is parked.
+    pub dmd_parked: bool,
+    /// When the make-safe finished, seconds since the Unix epoch.
+    pub at_unix_s: f64,
+    /// Failures met on the way (the make-safe goes on past each one).
+    pub errors: Vec<String>,
+}
+
+impl Rig {
+    /// Deadline for each step of a make-safe: long enough for a slow serial round trip, short
+    /// enough that a hung device cannot hold the laser on.
+    pub const MAKE_SAFE_STEP_TIMEOUT: Duration = Duration::from_secs(2);
+
+    /// Self-descriptions of the three devices.
+    pub fn describe(&self) -> Vec<DeviceInfo> {
+        vec![
+            self.dmd.describe(),
+            self.pulser.describe(),
+            self.detector.describe(),
+        ]
+    }
+
+    /// Disarms the pulser, then parks the DMD. Idempotent, and never stops half-way: each step
+    /// has its own deadline and a failing step does not skip the next.
+    pub async fn make_safe(&mut self) -> SafetyReport {
+        let mut errors = Vec::new();
+        let laser_disarmed =
+            match tokio::time::timeout(Self::MAKE_SAFE_STEP_TIMEOUT, self.pulser.disarm()).await {
+                Ok(Ok(())) => true,
+                Ok(Err(e)) => {
+                    errors.push(format!("pulser disarm: {e}"));
+                    false
+                }
+                Err(_) => {
+                    errors.push("pulser disarm: timed out".to_owned());
+                    false
+                }
+            };
+        let dmd_parked =
+            match tokio::time::timeout(Self::MAKE_SAFE_STEP_TIMEOUT, self.dmd.park()).await {
+                Ok(Ok(())) => true,
+                Ok(Err(e)) => {
+                    errors.push(format!("dmd park: {e}"));
+                    false
+                }
+                Err(_) => {
+                    errors.push("dmd park: timed out".to_owned());
+                    false
+                }
+            };
+        let at_unix_s = SystemTime::now()
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or(0.0);
+        SafetyReport {
+            laser_disarmed,
+            dmd_parked,
+            at_unix_s,
+            errors,
+        }
+    }
+}

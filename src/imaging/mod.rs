@@ -1,0 +1,6 @@
+//! The imaging core: layouts, patterns, reconstruction, ground truth and metrics.
+pub mod layout;
+pub mod metrics;
+pub mod patterns;
+pub mod recon;
+pub mod truth;

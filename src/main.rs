@@ -1,0 +1,416 @@
+//! `r3dcgi`: the command-line front end (layout, simulate, reconstruct).
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use r3dcgi::imaging::layout::{LayoutSpec, DEFAULT_CARTESIAN_RADIUS_MM};
+use r3dcgi::imaging::recon::Method;
+use r3dcgi::run::{self, SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE};
+use r3dcgi_drivers::BinSettings;
+use r3dcgi_sim::SimTiming;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+#[derive(Parser)]
+#[command(
+    name = "r3dcgi",
+    version,
+    about = "Retina-like 3-D computational ghost imaging: simulator, rig control and reconstruction"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print a sampling layout's facts (and optionally draw its cell map).
+    Layout {
+        #[command(flatten)]
+        layout: LayoutArgs,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Draw the cell map into this PNG file.
+        #[arg(long)]
+        png: Option<PathBuf>,
+    },
+    /// Run a whole simulated acquisition and reconstruction into a run folder.
+    Simulate(SimulateArgs),
+    /// Recompute every result of a run folder from spec.json, patterns.npy and histograms.npy.
+    Reconstruct {
+        /// The run folder.
+        dir: PathBuf,
+        /// Reconstruction method (default: the one in spec.json).
+        #[arg(long, value_enum)]
+        method: Option<MethodArg>,
+        /// Write results here instead of into DIR.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print summary.json to stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
+enum LayoutKind {
+    Retina,
+    Cartesian,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Gi,
+    Dgi,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Gi => Method::Gi,
+            MethodArg::Dgi => Method::Dgi,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TimingArg {
+    Fast,
+    Realistic,
+}
+
+#[derive(Args, Clone)]
+struct LayoutArgs {
+    /// Layout family.
+    #[arg(long, value_enum, default_value = "retina")]
+    layout: LayoutKind,
+    /// Rings P (retina).
+    #[arg(long)]
+    rings: Option<u32>,
+    /// Sectors Q per ring (retina).
+    #[arg(long)]
+    sectors: Option<u32>,
+    /// Fovea radius r0 in mm (retina).
+    #[arg(long)]
+    fovea_radius_mm: Option<f64>,
+    /// Field radius in mm (retina: outer edge of the last ring; cartesian: half the grid side).
+    #[arg(long)]
+    max_radius_mm: Option<f64>,
+    /// Fovea cell pitch in mm (retina; default 0.5).
+    #[arg(long)]
+    fovea_pitch_mm: Option<f64>,
+    /// Projection magnification, target-plane mm per DMD mirror (default: fit the field).
+    #[arg(long)]
+    mm_per_mirror: Option<f64>,
+    /// Columns (cartesian).
+    #[arg(long)]
+    cols: Option<u32>,
+    /// Rows (cartesian).
+    #[arg(long)]
+    rows: Option<u32>,
+}
+
+impl LayoutArgs {
+    /// The spec, with defaults filled in until three of the four retina parameters are known
+    /// (sectors 40, then rings 8, then the field radius `default_radius`).
+    fn spec(&self, default_radius: f64) -> anyhow::Result<LayoutSpec> {
+        match self.layout {
+            LayoutKind::Retina => {
+                if self.cols.is_some() || self.rows.is_some() {
+                    anyhow::bail!("--cols/--rows belong to --layout cartesian");
+                }
+                let mut rings = self.rings;
+                let mut sectors = self.sectors;
+                let mut r_max = self.max_radius_mm;
+                let count = |r: &Option<u32>, s: &Option<u32>, m: &Option<f64>| {
+                    usize::from(r.is_some())
+                        + usize::from(s.is_some())
+                        + usize::from(self.fovea_radius_mm.is_some())
+                        + usize::from(m.is_some())
+                };
+                if count(&rings, &sectors, &r_max) < 3 && sectors.is_none() {
+                    sectors = Some(40);
+                }
+                if count(&rings, &sectors, &r_max) < 3 && rings.is_none() {
+                    rings = Some(8);
+                }
+                if count(&rings, &sectors, &r_max) < 3 && r_max.is_none() {
+                    r_max = Some(default_radius);
+                }
+                Ok(LayoutSpec::Retina {
+                    rings,
+                    sectors,
+                    fovea_radius_mm: self.fovea_radius_mm,
+                    max_radius_mm: r_max,
+                    fovea_pitch_mm: self.fovea_pitch_mm,
+                    mm_per_mirror: self.mm_per_mirror,
+                })
+            }
+            LayoutKind::Cartesian => {
+                if self.rings.is_some()
+                    || self.sectors.is_some()
+                    || self.fovea_radius_mm.is_some()
+                    || self.fovea_pitch_mm.is_some()
+                {
+                    anyhow::bail!("--rings/--sectors/--fovea-radius-mm/--fovea-pitch-mm belong to --layout retina");
+                }
+                Ok(LayoutSpec::Cartesian {
+                    cols: self.cols.unwrap_or(64),
+                    rows: self.rows.unwrap_or(64),
+                    max_radius_mm: Some(self.max_radius_mm.unwrap_or(default_radius)),
+                    mm_per_mirror: self.mm_per_mirror,
+                })
+            }
+        }
+    }
+}
+
+#[derive(Args)]
+struct SimulateArgs {
+    /// Scene: `paper`, `pentagram`, `cameraman`, or a scene JSON file.
+    #[arg(long, default_value = "paper")]
+    scene: String,
+    #[command(flatten)]
+    layout: LayoutArgs,
+    /// Patterns per cell.
+    #[arg(long, default_value_t = 0.5)]
+    sampling_ratio: f64,
+    /// Seed of the patterns (and, derived, of the detector noise).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Reconstruction method.
+    #[arg(long, value_enum, default_value = "gi")]
+    method: MethodArg,
+    /// Laser pulses per pattern.
+    #[arg(long, default_value_t = 1)]
+    pulses_per_pattern: u32,
+    /// Histogram bin width, ps.
+    #[arg(long, default_value_t = DEFAULT_BIN_WIDTH_S * 1e12)]
+    bin_width_ps: f64,
+    /// Histogram bins.
+    #[arg(long, default_value_t = DEFAULT_BINS)]
+    bins: u32,
+    /// Start of bin 0 after the pulse, ns.
+    #[arg(long, default_value_t = 0.0)]
+    offset_ns: f64,
+    /// Side of the Cartesian slice images.
+    #[arg(long, default_value_t = DEFAULT_IMAGE_SIZE)]
+    image_size: usize,
+    /// Simulated device timing.
+    #[arg(long, value_enum, default_value = "fast")]
+    sim_timing: TimingArg,
+    /// Run folder to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Print summary.json to stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Field radius a built-in scene is meant for (the paper's four targets need 40 mm).
+fn default_radius(scene: &str) -> f64 {
+    if scene == "paper" {
+        40.0
+    } else {
+        DEFAULT_CARTESIAN_RADIUS_MM
+    }
+}
+
+fn usage_error(message: impl std::fmt::Display) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::from(2)
+}
+
+fn print_layout_text(s: &r3dcgi::imaging::layout::LayoutSummary) {
+    println!("kind                 {}", s.kind);
+    if let (Some(p), Some(q)) = (s.rings, s.sectors) {
+        println!("rings x sectors      {p} x {q}");
+    }
+    if let (Some(c), Some(r)) = (s.cols, s.rows) {
+        println!("cols x rows          {c} x {r}");
+    }
+    if let Some(r0) = s.r0_mm {
+        println!("fovea radius r0      {r0:.4} mm");
+    }
+    println!("max radius           {:.4} mm", s.max_radius_mm);
+    if let Some(e) = s.eps {
+        println!("growth factor eps    {e:.6}");
+    }
+    if let Some(p) = s.fovea_pitch_mm {
+        println!("fovea pitch          {p} mm");
+    }
+    println!("mm per mirror        {:.6}", s.mm_per_mirror);
+    println!("fovea cells          {}", s.fovea_cells);
+    println!("periphery cells      {}", s.periphery_cells);
+    println!("total cells          {}", s.total_cells);
+    println!(
+        "mirrors per cell     {} .. {}",
+        s.mirrors_per_cell_min, s.mirrors_per_cell_max
+    );
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_writer(std::io::stderr)
+        .init();
+    match cli.command {
+        Command::Layout { layout, json, png } => {
+            let spec = match layout.spec(DEFAULT_CARTESIAN_RADIUS_MM) {
+                Ok(s) => s,
+                Err(e) => return usage_error(e),
+            };
+            let built = match spec.build() {
+                Ok(l) => l,
+                Err(e) => return usage_error(e),
+            };
+            let s = built.summary();
+            if json {
+                match serde_json::to_string_pretty(&s) {
+                    Ok(t) => println!("{t}"),
+                    Err(e) => return usage_error(e),
+                }
+            } else {
+                print_layout_text(&s);
+            }
+            if let Some(path) = png {
+                if let Err(e) = r3dcgi::render::write_layout(&path, &built, 768) {
+                    eprintln!("error: {e}");
+                    return ExitCode::from(1);
+                }
+            }
+            ExitCode::SUCCESS
+        }
+        Command::Simulate(args) => simulate(args),
+        Command::Reconstruct {
+            dir,
+            method,
+            out,
+            json,
+        } => match run::reconstruct_folder(&dir, method.map(Into::into), out.as_deref()) {
+            Ok(summary) => {
+                if json {
+                    println!(
+                        "{}",
+                        serde_json::to_string_pretty(&summary).unwrap_or_default()
+                    );
+                } else {
+                    print_slices(&summary);
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => usage_error(e),
+        },
+    }
+}
+
+fn print_slices(summary: &run::Summary) {
+    for s in &summary.slices {
+        let f = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+        println!(
+            "slice {}: depth {:.3} m{}  snr {} dB  psnr {} dB  rmse {}",
+            s.index,
+            s.depth_m,
+            if s.empty { " (empty)" } else { "" },
+            f(s.snr_db),
+            f(s.psnr_db),
+            s.rmse.map_or("-".to_owned(), |v| format!("{v:.4}"))
+        );
+    }
+}
+
+fn simulate(args: SimulateArgs) -> ExitCode {
+    let layout = match args.layout.spec(default_radius(&args.scene)) {
+        Ok(s) => s,
+        Err(e) => return usage_error(e),
+    };
+    let req = SimulateRequest {
+        scene: args.scene.clone(),
+        layout,
+        sampling_ratio: args.sampling_ratio,
+        seed: args.seed,
+        method: args.method.into(),
+        pulses_per_pattern: args.pulses_per_pattern,
+        bins: BinSettings {
+            bin_width_s: args.bin_width_ps * 1e-12,
+            bins: args.bins,
+            offset_s: args.offset_ns * 1e-9,
+        },
+        image_size: args.image_size,
+        timing: match args.sim_timing {
+            TimingArg::Fast => SimTiming::Fast,
+            TimingArg::Realistic => SimTiming::Realistic,
+        },
+        out: args.out.clone(),
+    };
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let result: anyhow::Result<run::Summary> = runtime.block_on(async {
+        let stop = Arc::new(AtomicBool::new(false));
+        let on_signal = stop.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                on_signal.store(true, Ordering::Relaxed);
+            }
+        });
+        let bar = indicatif::ProgressBar::new(0);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{spinner} patterns {pos}/{len} [{bar:40}] {per_sec} eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        let summary = run::simulate(&req, stop, |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        })
+        .await
+        .with_context(|| format!("simulate into {}", req.out.display()));
+        bar.finish_and_clear();
+        summary
+    });
+    match result {
+        Ok(summary) => {
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&summary).unwrap_or_default()
+                );
+            } else {
+                println!(
+                    "{}: {} of {} patterns, written to {}",
+                    serde_json::to_value(summary.status).unwrap_or_default(),
+                    summary.patterns_completed,
+                    summary.patterns,
+                    req.out.display()
+                );
+                print_slices(&summary);
+            }
+            if summary.status == r3dcgi::acquire::RunStatus::Succeeded {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => {
+            // Bad input (layout, scene, ranges) is the user's to fix: exit 2 with one line.
+            let input = e
+                .downcast_ref::<r3dcgi::Error>()
+                .is_some_and(|e| !matches!(e, r3dcgi::Error::Io { .. }));
+            eprintln!("error: {:#}", e);
+            ExitCode::from(if input { 2 } else { 1 })
+        }
+    }
+}

@@ -1,0 +1,620 @@
+//! A whole run: acquisition on a rig, reconstruction, and the run folder that holds both.
+//!
+//! Folder contents: `spec.json` (everything needed to repeat or re-reconstruct the run),
+//! `patterns.npy` (M x cells, u8 0/1), `histograms.npy` (M x bins, u32), per slice `k`
+//! `slice_<k>.npy`, `slice_<k>_logpolar.npy` (retina layouts), `slice_<k>.png`, `cells_<k>.npy`,
+//! `truth_cells_<k>.npy` (the truth on the cells, what the metrics compare with), `truth_<k>.npy`, then `depth.npy`, `depth.png` and `summary.json`.
+
+use crate::acquire::{acquire, AcquisitionPlan, RunError, RunStatus};
+use crate::error::{Error, Result};
+use crate::imaging::layout::{Layout, LayoutSpec, LayoutSummary};
+use crate::imaging::metrics::{image_metrics, redundancy};
+use crate::imaging::patterns::{PatternFamily, PatternSet};
+use crate::imaging::recon::{reconstruct, HistogramSet, Method, ReconSettings, SliceResult};
+use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
+use crate::render;
+use ndarray::Array2;
+use r3dcgi_drivers::{BinSettings, MirrorSet, PulserSettings, SafetyReport, TriggerSource};
+use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Default histogram bin width: 100 ps (15 mm of depth).
+pub const DEFAULT_BIN_WIDTH_S: f64 = 100e-12;
+/// Default number of bins: 1024 x 100 ps covers returns out to 15.3 m.
+pub const DEFAULT_BINS: u32 = 1024;
+/// Default laser repetition period inside a burst (10 kHz).
+pub const DEFAULT_PERIOD_S: f64 = 1e-4;
+/// Default side of the Cartesian slice images.
+pub const DEFAULT_IMAGE_SIZE: usize = 64;
+/// Most slices a run reports.
+pub const MAX_SLICES: usize = 16;
+/// Most patterns a run may ask for: the histograms alone would fill memory beyond this.
+pub const MAX_PATTERNS: usize = 2_000_000;
+
+/// Everything needed to repeat a run or reconstruct it again (`spec.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// Version of r3dcgi that wrote the spec.
+    pub r3dcgi_version: String,
+    /// `sim` or `emulated` or `hardware`.
+    pub backend: String,
+    /// Scene name (built-in name or file stem).
+    pub scene_name: String,
+    /// The scene, in the scene-file format.
+    pub scene: serde_json::Value,
+    /// The layout, fully resolved.
+    pub layout: LayoutSpec,
+    /// Patterns per cell.
+    pub sampling_ratio: f64,
+    /// Number of patterns.
+    pub patterns: usize,
+    /// Pattern family.
+    pub pattern_family: PatternFamily,
+    /// Pattern seed.
+    pub seed: u64,
+    /// Seed of the simulated detector noise.
+    pub noise_seed: u64,
+    /// Reconstruction method.
+    pub method: Method,
+    /// Laser pulses per pattern.
+    pub pulses_per_pattern: u32,
+    /// Pulser settings.
+    pub pulser: PulserSettings,
+    /// Histogram time axis.
+    pub bins: BinSettings,
+    /// Side of the Cartesian slice images.
+    pub image_size: usize,
+    /// Timing of the simulated devices.
+    pub timing: SimTiming,
+    /// Self-description of every device at the start of the run.
+    #[serde(default)]
+    pub devices: serde_json::Value,
+}
+
+/// A request to simulate a run.
+#[derive(Debug, Clone)]
+pub struct SimulateRequest {
+    /// Built-in scene name or scene file.
+    pub scene: String,
+    /// Layout.
+    pub layout: LayoutSpec,
+    /// Patterns per cell.
+    pub sampling_ratio: f64,
+    /// Pattern seed (noise seed derives from it).
+    pub seed: u64,
+    /// Reconstruction method.
+    pub method: Method,
+    /// Laser pulses per pattern.
+    pub pulses_per_pattern: u32,
+    /// Histogram time axis.
+    pub bins: BinSettings,
+    /// Side of the slice images.
+    pub image_size: usize,
+    /// Timing of the simulated devices.
+    pub timing: SimTiming,
+    /// Output folder.
+    pub out: PathBuf,
+}
+
+/// Per-slice lines of `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SliceSummary {
+    /// Slice index `k` (file names use it).
+    pub index: usize,
+    /// Depth of the slice, m.
+    pub depth_m: f64,
+    /// Whether the slice holds no image.
+    pub empty: bool,
+    /// Why it is empty.
+    pub empty_reason: Option<String>,
+    /// Distance of the scene target the slice was matched with, if any.
+    pub target_distance_m: Option<f64>,
+    /// Affine-fitted energy SNR against the truth on the cells, dB.
+    pub snr_db: Option<f64>,
+    /// PSNR of the reflectivity estimate, dB.
+    pub psnr_db: Option<f64>,
+    /// RMSE of the reflectivity estimate.
+    pub rmse: Option<f64>,
+    /// Relative redundant ratio of the layout for this slice's target.
+    pub rrr: f64,
+    /// Relative effective ratio.
+    pub rer: f64,
+    /// Time window of the slice, ns after the pulse.
+    pub window_ns: [f64; 2],
+    /// Patterns used in the correlation.
+    pub patterns_used: usize,
+    /// Patterns dropped because the detector saturated in the slice.
+    pub patterns_saturated: usize,
+}
+
+/// Wall times of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Timings {
+    /// Acquisition (simulation through the device traits), s.
+    pub simulate_s: f64,
+    /// Reconstruction of every slice (correlations and flat field, no file I/O), s.
+    pub reconstruct_s: f64,
+    /// The whole command, s.
+    pub total_s: f64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// `succeeded`, `failed` or `interrupted`.
+    pub status: RunStatus,
+    /// Backend of the rig.
+    pub backend: String,
+    /// The layout facts.
+    pub layout: LayoutSummary,
+    /// Radius of the field, mm.
+    pub field_radius_mm: f64,
+    /// Patterns planned.
+    pub patterns: usize,
+    /// Patterns whose histograms were received.
+    pub patterns_completed: usize,
+    /// Patterns per cell.
+    pub sampling_ratio: f64,
+    /// Pattern seed.
+    pub seed: u64,
+    /// Reconstruction method.
+    pub method: Method,
+    /// Histogram bin width, s.
+    pub bin_width_s: f64,
+    /// Depth slices.
+    pub slices: Vec<SliceSummary>,
+    /// Wall times.
+    pub timings: Timings,
+    /// The failure, if the run failed.
+    pub error: Option<RunError>,
+    /// The make-safe at the end of the acquisition.
+    pub safety: Option<SafetyReport>,
+}
+
+fn validate_request(req: &SimulateRequest, cells: usize) -> Result<usize> {
+    if !(req.sampling_ratio.is_finite() && req.sampling_ratio > 0.0) {
+        return Err(Error::invalid(
+            "sampling_ratio",
+            format!("must be a positive number, got {}", req.sampling_ratio),
+        ));
+    }
+    let m = (req.sampling_ratio * cells as f64).round().max(1.0);
+    if m > MAX_PATTERNS as f64 {
+        return Err(Error::invalid(
+            "sampling_ratio",
+            format!(
+                "{} x {cells} cells asks for {m} patterns; at most {MAX_PATTERNS}",
+                req.sampling_ratio
+            ),
+        ));
+    }
+    if req.pulses_per_pattern == 0 {
+        return Err(Error::invalid("pulses_per_pattern", "must be at least 1"));
+    }
+    if !(8..=1024).contains(&req.image_size) {
+        return Err(Error::invalid(
+            "image_size",
+            format!("must be in 8..=1024, got {}", req.image_size),
+        ));
+    }
+    req.bins
+        .validate()
+        .map_err(|e| Error::invalid("bins", e.to_string()))?;
+    Ok(m as usize)
+}
+
+/// Derives the detector-noise seed from the pattern seed, so one `--seed` repeats a whole run
+/// while patterns and noise stay independent streams.
+pub fn noise_seed(seed: u64) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03
+}
+
+/// Simulates a whole run on the physics simulator and writes the run folder.
+/// `progress(done, total)` is called after each pattern; setting `stop` ends the run early with
+/// status `interrupted`, keeping what was measured.
+pub async fn simulate(
+    req: &SimulateRequest,
+    stop: Arc<AtomicBool>,
+    progress: impl FnMut(usize, usize),
+) -> Result<Summary> {
+    let t_start = Instant::now();
+    let scene = Scene::load(&req.scene)?;
+    let layout = req.layout.build()?;
+    let m = validate_request(req, layout.len())?;
+    let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
+    let model = ForwardModel::new(&scene, layout.projection(), &hints, req.bins)?;
+    let world = SimWorld::new(model, noise_seed(req.seed), req.timing);
+    let mut rig = world.rig();
+    let pulser = PulserSettings {
+        period_s: DEFAULT_PERIOD_S,
+        pulses_per_trigger: req.pulses_per_pattern,
+        trigger: TriggerSource::Software,
+        width_s: 1e-8,
+        delay_s: 0.0,
+    };
+    let devices = serde_json::to_value(rig.describe()).unwrap_or(serde_json::Value::Null);
+    let spec = RunSpec {
+        r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
+        backend: "sim".into(),
+        scene_name: scene.name.clone(),
+        scene: scene.to_json(),
+        layout: layout.resolved_spec(),
+        sampling_ratio: req.sampling_ratio,
+        patterns: m,
+        pattern_family: PatternFamily::Bernoulli,
+        seed: req.seed,
+        noise_seed: noise_seed(req.seed),
+        method: req.method,
+        pulses_per_pattern: req.pulses_per_pattern,
+        pulser,
+        bins: req.bins,
+        image_size: req.image_size,
+        timing: req.timing,
+        devices,
+    };
+    std::fs::create_dir_all(&req.out).map_err(|e| Error::io(&req.out, e))?;
+    write_json(&req.out.join("spec.json"), &spec)?;
+    let plan = AcquisitionPlan {
+        patterns: m,
+        seed: req.seed,
+        pulser,
+        bins: req.bins,
+    };
+    let mut progress = progress;
+    let t_acq = Instant::now();
+    let outcome = acquire(&mut rig, &layout, &plan, stop, |i, _| progress(i + 1, m)).await;
+    let simulate_s = t_acq.elapsed().as_secs_f64();
+    let histograms = HistogramSet {
+        bins: req.bins.bins as usize,
+        counts: outcome
+            .histograms
+            .iter()
+            .flat_map(|h| h.counts.iter().copied())
+            .collect(),
+    };
+    write_raw(&req.out, &outcome.patterns, &histograms)?;
+    let (slices, reconstruct_s) = reconstruct_and_write(
+        &req.out,
+        &spec,
+        &layout,
+        &scene,
+        &outcome.patterns,
+        &histograms,
+        req.method,
+    )?;
+    let summary = Summary {
+        status: outcome.status,
+        backend: spec.backend.clone(),
+        layout: layout.summary(),
+        field_radius_mm: layout.field_radius_mm(),
+        patterns: m,
+        patterns_completed: outcome.patterns.len(),
+        sampling_ratio: req.sampling_ratio,
+        seed: req.seed,
+        method: req.method,
+        bin_width_s: req.bins.bin_width_s,
+        slices,
+        timings: Timings {
+            simulate_s,
+            reconstruct_s,
+            total_s: t_start.elapsed().as_secs_f64(),
+        },
+        error: outcome.error,
+        safety: Some(outcome.safety),
+    };
+    write_json(&req.out.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+/// Recomputes every result of the run folder `dir` from `spec.json`, `patterns.npy` and
+/// `histograms.npy` alone, writing into `out` (default: `dir`).
+pub fn reconstruct_folder(
+    dir: &Path,
+    method: Option<Method>,
+    out: Option<&Path>,
+) -> Result<Summary> {
+    let t_start = Instant::now();
+    let spec_path = dir.join("spec.json");
+    let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
+    let spec: RunSpec = serde_json::from_str(&text).map_err(|e| Error::RunFolder {
+        path: spec_path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let scene_text = serde_json::to_string(&spec.scene).unwrap_or_default();
+    let scene = Scene::from_json_str(&scene_text, dir, &spec.scene_name)?;
+    let layout = spec.layout.build()?;
+    let (patterns, histograms) = read_raw(dir, layout.len(), spec.bins.bins as usize)?;
+    let out = out.unwrap_or(dir);
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    if out != dir {
+        write_json(&out.join("spec.json"), &spec)?;
+        write_raw(out, &patterns, &histograms)?;
+    }
+    let method = method.unwrap_or(spec.method);
+    let (slices, reconstruct_s) =
+        reconstruct_and_write(out, &spec, &layout, &scene, &patterns, &histograms, method)?;
+    // Status, error and safety belong to the acquisition; keep what the original summary said.
+    let old: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let status = match old.get("status").and_then(|s| s.as_str()) {
+        Some("failed") => RunStatus::Failed,
+        Some("interrupted") => RunStatus::Interrupted,
+        _ if patterns.len() < spec.patterns => RunStatus::Interrupted,
+        _ => RunStatus::Succeeded,
+    };
+    let error = old
+        .get("error")
+        .and_then(|e| serde_json::from_value::<RunErrorRecord>(e.clone()).ok())
+        .map(Into::into);
+    let summary = Summary {
+        status,
+        backend: spec.backend.clone(),
+        layout: layout.summary(),
+        field_radius_mm: layout.field_radius_mm(),
+        patterns: spec.patterns,
+        patterns_completed: patterns.len(),
+        sampling_ratio: spec.sampling_ratio,
+        seed: spec.seed,
+        method,
+        bin_width_s: spec.bins.bin_width_s,
+        slices,
+        timings: Timings {
+            simulate_s: old
+                .pointer("/timings/simulate_s")
+                .and_then(|v| v.as_f64())
+                .unwrap_or(0.0),
+            reconstruct_s,
+            total_s: t_start.elapsed().as_secs_f64(),
+        },
+        error,
+        safety: old
+            .get("safety")
+            .and_then(|s| serde_json::from_value::<SafetyRecord>(s.clone()).ok())
+            .map(Into::into),
+    };
+    write_json(&out.join("summary.json"), &summary)?;
+    Ok(summary)
+}
+
+#[derive(Deserialize)]
+struct RunErrorRecord {
+    device: String,
+    operation: String,
+    kind: String,
+    message: String,
+    pattern: Option<u64>,
+}
+
+impl From<RunErrorRecord> for RunError {
+    fn from(r: RunErrorRecord) -> Self {
+        RunError {
+            device: r.device,
+            operation: r.operation,
+            kind: r.kind,
+            message: r.message,
+            pattern: r.pattern,
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct SafetyRecord {
+    laser_disarmed: bool,
+    dmd_parked: bool,
+    at_unix_s: f64,
+    errors: Vec<String>,
+}
+
+impl From<SafetyRecord> for SafetyReport {
+    fn from(r: SafetyRecord) -> Self {
+        SafetyReport {
+            laser_disarmed: r.laser_disarmed,
+            dmd_parked: r.dmd_parked,
+            at_unix_s: r.at_unix_s,
+            errors: r.errors,
+        }
+    }
+}
+
+/// Reconstructs and writes every per-slice file and the depth map; returns the slice summaries
+/// and the reconstruction time.
+#[allow(clippy::too_many_arguments)]
+fn reconstruct_and_write(
+    out: &Path,
+    spec: &RunSpec,
+    layout: &Layout,
+    scene: &Scene,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+    method: Method,
+) -> Result<(Vec<SliceSummary>, f64)> {
+    let settings = ReconSettings {
+        layout,
+        scene,
+        bins: spec.bins,
+        pulses_per_pattern: spec.pulses_per_pattern,
+        saturation_counts: Some(scene.detector.saturation_counts_per_bin),
+        method,
+        max_slices: MAX_SLICES,
+    };
+    let t = Instant::now();
+    let results = reconstruct(&settings, patterns, histograms);
+    let reconstruct_s = t.elapsed().as_secs_f64();
+    let n = spec.image_size;
+    let cover = layout.pixel_cover(n, 4);
+    let mut summaries = Vec::with_capacity(results.len());
+    let mut images = Vec::with_capacity(results.len());
+    for (k, r) in results.iter().enumerate() {
+        let distance = matching_distance(scene, r.window.depth_m);
+        let truth = truth_cells(layout, scene, distance);
+        let image = cover.resample(&r.cells);
+        write_f32(&out.join(format!("slice_{k}.npy")), &image, n, n)?;
+        write_f64(&out.join(format!("cells_{k}.npy")), &r.cells)?;
+        write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
+        if let Some((p, q)) = layout.rings_sectors() {
+            let lp = &r.cells[layout.fovea_cells()..];
+            write_f32(
+                &out.join(format!("slice_{k}_logpolar.npy")),
+                lp,
+                p as usize,
+                q as usize,
+            )?;
+        }
+        render::write_grey(&out.join(format!("slice_{k}.png")), &image, n)?;
+        let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
+        write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
+        summaries.push(slice_summary(k, r, &truth, distance, spec.bins));
+        images.push((r.empty_reason.is_none(), r.window.depth_m, image));
+    }
+    let depth = depth_map(&images, n);
+    let depth_f32: Vec<f64> = depth.iter().map(|d| d.unwrap_or(0.0)).collect();
+    write_f32(&out.join("depth.npy"), &depth_f32, n, n)?;
+    render::write_depth(&out.join("depth.png"), &depth, n)?;
+    Ok((summaries, reconstruct_s))
+}
+
+fn slice_summary(
+    k: usize,
+    r: &SliceResult,
+    truth: &[f64],
+    distance: Option<f64>,
+    bins: BinSettings,
+) -> SliceSummary {
+    let empty = r.empty_reason.is_some();
+    let metrics = (!empty).then(|| image_metrics(&r.cells, truth));
+    let (rrr, rer) = redundancy(truth);
+    let a = bins.offset_s + r.window.first_bin as f64 * bins.bin_width_s;
+    let b = bins.offset_s + r.window.end_bin as f64 * bins.bin_width_s;
+    SliceSummary {
+        index: k,
+        depth_m: r.window.depth_m,
+        empty,
+        empty_reason: r.empty_reason.clone(),
+        target_distance_m: distance,
+        snr_db: metrics.and_then(|m| m.snr_db),
+        psnr_db: metrics.and_then(|m| m.psnr_db),
+        rmse: metrics.map(|m| m.rmse),
+        rrr,
+        rer,
+        window_ns: [a * 1e9, b * 1e9],
+        patterns_used: r.patterns_used,
+        patterns_saturated: r.patterns_saturated,
+    }
+}
+
+/// Per pixel, the depth of the slice that returns most strongly there (each slice's image scaled
+/// to its own bright level), or `None` where no slice rises above a third of its bright level.
+pub fn depth_map(images: &[(bool, f64, Vec<f64>)], n: usize) -> Vec<Option<f64>> {
+    let scales: Vec<f64> = images
+        .iter()
+        .map(|(_, _, img)| {
+            let mut pos: Vec<f64> = img.iter().copied().filter(|v| *v > 0.0).collect();
+            pos.sort_by(f64::total_cmp);
+            pos.get((pos.len() as f64 * 0.98) as usize)
+                .copied()
+                .unwrap_or(0.0)
+        })
+        .collect();
+    (0..n * n)
+        .map(|px| {
+            let mut best: Option<(f64, f64)> = None;
+            for ((ok, depth, img), &scale) in images.iter().zip(&scales) {
+                if !ok || scale <= 0.0 {
+                    continue;
+                }
+                let v = img[px] / scale;
+                if v > 1.0 / 3.0 && best.is_none_or(|(bv, _)| v > bv) {
+                    best = Some((v, *depth));
+                }
+            }
+            best.map(|(_, d)| d)
+        })
+        .collect()
+}
+
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| Error::io(path, e))?;
+    // Write then rename, so a crash never leaves half a JSON file behind.
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text + "\n").map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+fn write_f32(path: &Path, values: &[f64], rows: usize, cols: usize) -> Result<()> {
+    let data: Vec<f32> = values.iter().map(|&v| v as f32).collect();
+    let arr = Array2::from_shape_vec((rows, cols), data).map_err(|e| Error::io(path, e))?;
+    ndarray_npy::write_npy(path, &arr).map_err(|e| Error::io(path, e))
+}
+
+fn write_f64(path: &Path, values: &[f64]) -> Result<()> {
+    let arr = ndarray::Array1::from_vec(values.to_vec());
+    ndarray_npy::write_npy(path, &arr).map_err(|e| Error::io(path, e))
+}
+
+/// Writes `patterns.npy` (M x cells, u8) and `histograms.npy` (M x bins, u32).
+pub fn write_raw(dir: &Path, patterns: &PatternSet, histograms: &HistogramSet) -> Result<()> {
+    let p = dir.join("patterns.npy");
+    let arr = Array2::from_shape_vec((patterns.len(), patterns.cells()), patterns.to_bytes())
+        .map_err(|e| Error::io(&p, e))?;
+    ndarray_npy::write_npy(&p, &arr).map_err(|e| Error::io(&p, e))?;
+    let h = dir.join("histograms.npy");
+    let arr = Array2::from_shape_vec(
+        (histograms.len(), histograms.bins),
+        histograms.counts.clone(),
+    )
+    .map_err(|e| Error::io(&h, e))?;
+    ndarray_npy::write_npy(&h, &arr).map_err(|e| Error::io(&h, e))
+}
+
+/// Reads and checks `patterns.npy` and `histograms.npy` of a run folder.
+pub fn read_raw(dir: &Path, cells: usize, bins: usize) -> Result<(PatternSet, HistogramSet)> {
+    let folder_err = |p: &Path, message: String| Error::RunFolder {
+        path: p.display().to_string(),
+        message,
+    };
+    let p = dir.join("patterns.npy");
+    let pat: Array2<u8> = ndarray_npy::read_npy(&p)
+        .map_err(|e| folder_err(&p, format!("not an M x cells u8 array: {e}")))?;
+    if pat.ncols() != cells {
+        return Err(folder_err(
+            &p,
+            format!(
+                "has {} columns; the layout in spec.json has {cells} cells",
+                pat.ncols()
+            ),
+        ));
+    }
+    let bytes: Vec<u8> = pat.iter().copied().collect();
+    let patterns = PatternSet::from_bytes(cells, &bytes).map_err(|e| folder_err(&p, e))?;
+    let h = dir.join("histograms.npy");
+    let hist: Array2<u32> = ndarray_npy::read_npy(&h)
+        .map_err(|e| folder_err(&h, format!("not an M x bins u32 array: {e}")))?;
+    if hist.ncols() != bins {
+        return Err(folder_err(
+            &h,
+            format!("has {} bins per row; spec.json says {bins}", hist.ncols()),
+        ));
+    }
+    if hist.nrows() != patterns.len() {
+        return Err(folder_err(
+            &h,
+            format!(
+                "has {} rows but patterns.npy has {}",
+                hist.nrows(),
+                patterns.len()
+            ),
+        ));
+    }
+    let histograms = HistogramSet {
+        bins,
+        counts: hist.iter().copied().collect(),
+    };
+    Ok((patterns, histograms))
+}

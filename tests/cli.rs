@@ -1,0 +1,274 @@
+//! The `r3dcgi` binary: output formats and exit codes.
+
+use std::process::Command;
+
+fn r3dcgi(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_r3dcgi"))
+        .args(args)
+        .output()
+        .expect("binary runs")
+}
+
+#[test]
+fn layout_json_has_the_documented_fields() {
+    let out = r3dcgi(&[
+        "layout",
+        "--rings",
+        "8",
+        "--sectors",
+        "40",
+        "--max-radius-mm",
+        "25",
+        "--json",
+    ]);
+    assert!(out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    for key in [
+        "kind",
+        "rings",
+        "sectors",
+        "r0_mm",
+        "max_radius_mm",
+        "eps",
+        "fovea_pitch_mm",
+        "fovea_cells",
+        "periphery_cells",
+        "total_cells",
+        "mirrors_per_cell_min",
+        "mirrors_per_cell_max",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing");
+    }
+    assert_eq!(v["kind"], "retina");
+    assert_eq!(v["periphery_cells"], 320);
+    assert!((v["r0_mm"].as_f64().expect("number") - 7.11).abs() < 0.01);
+    let out = r3dcgi(&[
+        "layout",
+        "--layout",
+        "cartesian",
+        "--cols",
+        "64",
+        "--rows",
+        "64",
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(v["total_cells"], 4096);
+    assert_eq!(v["kind"], "cartesian");
+}
+
+#[test]
+fn bad_layouts_exit_2_with_one_line_naming_the_parameter() {
+    for (args, name) in [
+        (
+            vec![
+                "layout",
+                "--rings",
+                "8",
+                "--sectors",
+                "2",
+                "--max-radius-mm",
+                "25",
+            ],
+            "sectors",
+        ),
+        (
+            vec![
+                "layout",
+                "--sectors",
+                "40",
+                "--fovea-radius-mm",
+                "0",
+                "--max-radius-mm",
+                "25",
+            ],
+            "fovea_radius_mm",
+        ),
+        (
+            vec![
+                "layout",
+                "--sectors",
+                "40",
+                "--fovea-radius-mm",
+                "30",
+                "--max-radius-mm",
+                "25",
+            ],
+            "max_radius_mm",
+        ),
+        (
+            vec![
+                "layout",
+                "--rings",
+                "8",
+                "--sectors",
+                "40",
+                "--max-radius-mm",
+                "NaN",
+            ],
+            "max_radius_mm",
+        ),
+        (
+            vec![
+                "layout",
+                "--rings",
+                "8",
+                "--sectors",
+                "40",
+                "--max-radius-mm",
+                "25",
+                "--mm-per-mirror",
+                "0.01",
+            ],
+            "mm_per_mirror",
+        ),
+        (
+            vec![
+                "layout",
+                "--rings",
+                "8",
+                "--sectors",
+                "40",
+                "--max-radius-mm",
+                "25",
+                "--fovea-pitch-mm",
+                "0.001",
+            ],
+            "fovea_pitch_mm",
+        ),
+    ] {
+        let out = r3dcgi(&args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.contains(name), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn layout_png_draws_the_cell_map() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let png = dir.path().join("layout.png");
+    let out = r3dcgi(&[
+        "layout",
+        "--rings",
+        "8",
+        "--sectors",
+        "40",
+        "--max-radius-mm",
+        "25",
+        "--png",
+        png.to_str().expect("utf8"),
+    ]);
+    assert!(out.status.success());
+    let bytes = std::fs::read(&png).expect("png written");
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+#[test]
+fn simulate_json_prints_the_summary_and_reconstruct_reads_it_back() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = dir.path().join("run");
+    let out = r3dcgi(&[
+        "simulate",
+        "--scene",
+        "pentagram",
+        "--max-radius-mm",
+        "25",
+        "--sampling-ratio",
+        "0.5",
+        "--seed",
+        "4",
+        "--out",
+        run.to_str().expect("utf8"),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    for key in [
+        "status",
+        "backend",
+        "layout",
+        "field_radius_mm",
+        "patterns",
+        "patterns_completed",
+        "sampling_ratio",
+        "seed",
+        "method",
+        "bin_width_s",
+        "slices",
+        "timings",
+        "error",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing");
+    }
+    assert_eq!(v["status"], "succeeded");
+    assert_eq!(v["backend"], "sim");
+    for key in [
+        "index", "depth_m", "empty", "snr_db", "psnr_db", "rmse", "rrr", "rer",
+    ] {
+        assert!(v["slices"][0].get(key).is_some(), "slices[0].{key} missing");
+    }
+    for key in ["simulate_s", "reconstruct_s", "total_s"] {
+        assert!(v["timings"][key].is_number());
+    }
+    let out = r3dcgi(&[
+        "reconstruct",
+        run.to_str().expect("utf8"),
+        "--method",
+        "dgi",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(v["method"], "dgi");
+}
+
+#[test]
+fn bad_simulate_and_reconstruct_inputs_exit_2() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out_dir = dir.path().join("x");
+    let o = out_dir.to_str().expect("utf8");
+    for args in [
+        vec!["simulate", "--scene", "nosuchscene.json", "--out", o],
+        vec![
+            "simulate",
+            "--scene",
+            "paper",
+            "--sampling-ratio",
+            "0",
+            "--out",
+            o,
+        ],
+        vec![
+            "simulate",
+            "--scene",
+            "paper",
+            "--rings",
+            "8",
+            "--sectors",
+            "1",
+            "--out",
+            o,
+        ],
+        vec!["simulate", "--scene", "paper", "--bins", "0", "--out", o],
+        vec!["reconstruct", o],
+    ] {
+        let out = r3dcgi(&args);
+        assert_eq!(
+            out.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(!out.stderr.is_empty());
+    }
+}

@@ -1,0 +1,75 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use r3dcgi::imaging::layout::LayoutSpec;
+use r3dcgi::imaging::recon::Method;
+use r3dcgi::run::{simulate, SimulateRequest, Summary};
+use r3dcgi_drivers::BinSettings;
+use r3dcgi_sim::SimTiming;
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+/// The CLI's default time axis.
+pub fn default_bins() -> BinSettings {
+    BinSettings {
+        bin_width_s: 100e-12,
+        bins: 1024,
+        offset_s: 0.0,
+    }
+}
+
+/// A simulate request with the CLI's defaults.
+pub fn request(
+    scene: &str,
+    layout: LayoutSpec,
+    sampling_ratio: f64,
+    seed: u64,
+    out: &Path,
+) -> SimulateRequest {
+    SimulateRequest {
+        scene: scene.to_owned(),
+        layout,
+        sampling_ratio,
+        seed,
+        method: Method::Gi,
+        pulses_per_pattern: 1,
+        bins: default_bins(),
+        image_size: 64,
+        timing: SimTiming::Fast,
+        out: out.to_path_buf(),
+    }
+}
+
+/// Runs a simulation to completion on a private runtime.
+pub fn run(req: &SimulateRequest) -> Summary {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(simulate(req, Arc::new(AtomicBool::new(false)), |_, _| {}))
+        .expect("simulation runs")
+}
+
+/// Reads an f32 2-D array from a run folder.
+pub fn read_f32(path: &Path) -> ndarray::Array2<f32> {
+    ndarray_npy::read_npy(path).expect("readable npy")
+}
+
+/// Pearson correlation of two equally long slices.
+pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let ma = a.iter().sum::<f64>() / n;
+    let mb = b.iter().sum::<f64>() / n;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma) * (x - ma);
+        sbb += (y - mb) * (y - mb);
+    }
+    if saa == 0.0 || sbb == 0.0 {
+        0.0
+    } else {
+        sab / (saa * sbb).sqrt()
+    }
+}
