@@ -12,7 +12,7 @@ pub enum Error {
     #[error(transparent)]
     Layout(#[from] LayoutError),
     /// The scene could not be loaded.
-    #[error("scene: {0}")]
+    #[error(transparent)]
     Scene(#[from] SceneError),
     /// The scene does not fit the acquisition (e.g. a return outside the histogram window).
     #[error(transparent)]

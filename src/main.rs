@@ -12,6 +12,14 @@ use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+/// Like `println!`, but a closed pipe (`r3dcgi layout | head`) is not a panic.
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout().lock(), $($arg)*);
+    }};
+}
+
 #[derive(Parser)]
 #[command(
     name = "r3dcgi",
@@ -223,29 +231,36 @@ fn usage_error(message: impl std::fmt::Display) -> ExitCode {
     ExitCode::from(2)
 }
 
+
+/// Exit code of a library error: 1 for I/O (the input was fine), 2 for bad input.
+fn library_error(e: &r3dcgi::Error) -> ExitCode {
+    eprintln!("error: {e}");
+    ExitCode::from(if matches!(e, r3dcgi::Error::Io { .. }) { 1 } else { 2 })
+}
+
 fn print_layout_text(s: &r3dcgi::imaging::layout::LayoutSummary) {
-    println!("kind                 {}", s.kind);
+    outln!("kind                 {}", s.kind);
     if let (Some(p), Some(q)) = (s.rings, s.sectors) {
-        println!("rings x sectors      {p} x {q}");
+        outln!("rings x sectors      {p} x {q}");
     }
     if let (Some(c), Some(r)) = (s.cols, s.rows) {
-        println!("cols x rows          {c} x {r}");
+        outln!("cols x rows          {c} x {r}");
     }
     if let Some(r0) = s.r0_mm {
-        println!("fovea radius r0      {r0:.4} mm");
+        outln!("fovea radius r0      {r0:.4} mm");
     }
-    println!("max radius           {:.4} mm", s.max_radius_mm);
+    outln!("max radius           {:.4} mm", s.max_radius_mm);
     if let Some(e) = s.eps {
-        println!("growth factor eps    {e:.6}");
+        outln!("growth factor eps    {e:.6}");
     }
     if let Some(p) = s.fovea_pitch_mm {
-        println!("fovea pitch          {p} mm");
+        outln!("fovea pitch          {p} mm");
     }
-    println!("mm per mirror        {:.6}", s.mm_per_mirror);
-    println!("fovea cells          {}", s.fovea_cells);
-    println!("periphery cells      {}", s.periphery_cells);
-    println!("total cells          {}", s.total_cells);
-    println!(
+    outln!("mm per mirror        {:.6}", s.mm_per_mirror);
+    outln!("fovea cells          {}", s.fovea_cells);
+    outln!("periphery cells      {}", s.periphery_cells);
+    outln!("total cells          {}", s.total_cells);
+    outln!(
         "mirrors per cell     {} .. {}",
         s.mirrors_per_cell_min, s.mirrors_per_cell_max
     );
@@ -270,7 +285,7 @@ fn main() -> ExitCode {
             let s = built.summary();
             if json {
                 match serde_json::to_string_pretty(&s) {
-                    Ok(t) => println!("{t}"),
+                    Ok(t) => outln!("{t}"),
                     Err(e) => return usage_error(e),
                 }
             } else {
@@ -293,7 +308,7 @@ fn main() -> ExitCode {
         } => match run::reconstruct_folder(&dir, method.map(Into::into), out.as_deref()) {
             Ok(summary) => {
                 if json {
-                    println!(
+                    outln!(
                         "{}",
                         serde_json::to_string_pretty(&summary).unwrap_or_default()
                     );
@@ -302,7 +317,7 @@ fn main() -> ExitCode {
                 }
                 ExitCode::SUCCESS
             }
-            Err(e) => usage_error(e),
+            Err(e) => library_error(&e),
         },
     }
 }
@@ -310,7 +325,7 @@ fn main() -> ExitCode {
 fn print_slices(summary: &run::Summary) {
     for s in &summary.slices {
         let f = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
-        println!(
+        outln!(
             "slice {}: depth {:.3} m{}  snr {} dB  psnr {} dB  rmse {}",
             s.index,
             s.depth_m,
@@ -384,14 +399,17 @@ fn simulate(args: SimulateArgs) -> ExitCode {
     match result {
         Ok(summary) => {
             if args.json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&summary).unwrap_or_default()
                 );
             } else {
-                println!(
+                outln!(
                     "{}: {} of {} patterns, written to {}",
-                    serde_json::to_value(summary.status).unwrap_or_default(),
+                    serde_json::to_value(summary.status)
+                        .ok()
+                        .and_then(|v| v.as_str().map(str::to_owned))
+                        .unwrap_or_default(),
                     summary.patterns_completed,
                     summary.patterns,
                     req.out.display()

@@ -36,44 +36,85 @@ pub const MAX_SLICES: usize = 16;
 pub const MAX_PATTERNS: usize = 2_000_000;
 
 /// Everything needed to repeat a run or reconstruct it again (`spec.json`).
+///
+/// Only `layout` and `bins` are required, so a spec can be written by hand for data recorded
+/// elsewhere; every other field has a default (without a `scene` the default instrument is used
+/// for the flat field and no truth or metrics are computed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSpec {
     /// Version of r3dcgi that wrote the spec.
+    #[serde(default)]
     pub r3dcgi_version: String,
-    /// `sim` or `emulated` or `hardware`.
+    /// `sim` or `emulated` or `hardware` (`external` for data recorded elsewhere).
+    #[serde(default = "external_backend")]
     pub backend: String,
     /// Scene name (built-in name or file stem).
+    #[serde(default)]
     pub scene_name: String,
-    /// The scene, in the scene-file format.
-    pub scene: serde_json::Value,
+    /// The scene, in the scene-file format (its laser, receiver and detector describe the
+    /// instrument; its targets give the truth).
+    #[serde(default)]
+    pub scene: Option<serde_json::Value>,
     /// The layout, fully resolved.
     pub layout: LayoutSpec,
     /// Patterns per cell.
+    #[serde(default)]
     pub sampling_ratio: f64,
-    /// Number of patterns.
+    /// Number of patterns planned (0: as many as `patterns.npy` holds).
+    #[serde(default)]
     pub patterns: usize,
     /// Pattern family.
+    #[serde(default)]
     pub pattern_family: PatternFamily,
     /// Pattern seed.
+    #[serde(default)]
     pub seed: u64,
     /// Seed of the simulated detector noise.
+    #[serde(default)]
     pub noise_seed: u64,
     /// Reconstruction method.
+    #[serde(default)]
     pub method: Method,
     /// Laser pulses per pattern.
+    #[serde(default = "one")]
     pub pulses_per_pattern: u32,
     /// Pulser settings.
+    #[serde(default = "default_pulser")]
     pub pulser: PulserSettings,
     /// Histogram time axis.
     pub bins: BinSettings,
     /// Side of the Cartesian slice images.
+    #[serde(default = "default_image_size")]
     pub image_size: usize,
     /// Timing of the simulated devices.
+    #[serde(default)]
     pub timing: SimTiming,
     /// Self-description of every device at the start of the run.
     #[serde(default)]
     pub devices: serde_json::Value,
+}
+
+fn external_backend() -> String {
+    "external".into()
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn default_image_size() -> usize {
+    DEFAULT_IMAGE_SIZE
+}
+
+fn default_pulser() -> PulserSettings {
+    PulserSettings {
+        period_s: DEFAULT_PERIOD_S,
+        pulses_per_trigger: 1,
+        trigger: TriggerSource::Software,
+        width_s: 1e-8,
+        delay_s: 0.0,
+    }
 }
 
 /// A request to simulate a run.
@@ -120,10 +161,10 @@ pub struct SliceSummary {
     pub psnr_db: Option<f64>,
     /// RMSE of the reflectivity estimate.
     pub rmse: Option<f64>,
-    /// Relative redundant ratio of the layout for this slice's target.
-    pub rrr: f64,
-    /// Relative effective ratio.
-    pub rer: f64,
+    /// Relative redundant ratio of the layout for this slice's target (null without a truth).
+    pub rrr: Option<f64>,
+    /// Relative effective ratio (null without a truth).
+    pub rer: Option<f64>,
     /// Time window of the slice, ns after the pulse.
     pub window_ns: [f64; 2],
     /// Patterns used in the correlation.
@@ -231,18 +272,15 @@ pub async fn simulate(
     let world = SimWorld::new(model, noise_seed(req.seed), req.timing);
     let mut rig = world.rig();
     let pulser = PulserSettings {
-        period_s: DEFAULT_PERIOD_S,
         pulses_per_trigger: req.pulses_per_pattern,
-        trigger: TriggerSource::Software,
-        width_s: 1e-8,
-        delay_s: 0.0,
+        ..default_pulser()
     };
     let devices = serde_json::to_value(rig.describe()).unwrap_or(serde_json::Value::Null);
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
         backend: "sim".into(),
         scene_name: scene.name.clone(),
-        scene: scene.to_json(),
+        scene: Some(scene.to_json()),
         layout: layout.resolved_spec(),
         sampling_ratio: req.sampling_ratio,
         patterns: m,
@@ -320,13 +358,39 @@ pub fn reconstruct_folder(
 ) -> Result<Summary> {
     let t_start = Instant::now();
     let spec_path = dir.join("spec.json");
-    let text = std::fs::read_to_string(&spec_path).map_err(|e| Error::io(&spec_path, e))?;
+    let text = std::fs::read_to_string(&spec_path).map_err(|e| match e.kind() {
+        // A wrong path is the user's to fix, not a failing disk.
+        std::io::ErrorKind::NotFound => Error::RunFolder {
+            path: spec_path.display().to_string(),
+            message: "not found: a run folder holds spec.json, patterns.npy and histograms.npy".into(),
+        },
+        _ => Error::io(&spec_path, e),
+    })?;
     let spec: RunSpec = serde_json::from_str(&text).map_err(|e| Error::RunFolder {
         path: spec_path.display().to_string(),
         message: e.to_string(),
     })?;
-    let scene_text = serde_json::to_string(&spec.scene).unwrap_or_default();
-    let scene = Scene::from_json_str(&scene_text, dir, &spec.scene_name)?;
+    let scene = match &spec.scene {
+        Some(value) => Scene::from_json_str(&value.to_string(), dir, &spec.scene_name)?,
+        // No scene: the default instrument for the flat field, no targets, so no truth.
+        None => Scene {
+            name: spec.scene_name.clone(),
+            targets: Vec::new(),
+            laser: Default::default(),
+            receiver: Default::default(),
+            detector: Default::default(),
+        },
+    };
+    if spec.image_size < 8 || spec.image_size > 1024 {
+        return Err(Error::RunFolder {
+            path: spec_path.display().to_string(),
+            message: format!("image_size must be in 8..=1024, got {}", spec.image_size),
+        });
+    }
+    spec.bins.validate().map_err(|e| Error::RunFolder {
+        path: spec_path.display().to_string(),
+        message: e.to_string(),
+    })?;
     let layout = spec.layout.build()?;
     let (patterns, histograms) = read_raw(dir, layout.len(), spec.bins.bins as usize)?;
     let out = out.unwrap_or(dir);
@@ -346,7 +410,7 @@ pub fn reconstruct_folder(
     let status = match old.get("status").and_then(|s| s.as_str()) {
         Some("failed") => RunStatus::Failed,
         Some("interrupted") => RunStatus::Interrupted,
-        _ if patterns.len() < spec.patterns => RunStatus::Interrupted,
+        _ if spec.patterns > 0 && patterns.len() < spec.patterns => RunStatus::Interrupted,
         _ => RunStatus::Succeeded,
     };
     let error = old
@@ -358,7 +422,7 @@ pub fn reconstruct_folder(
         backend: spec.backend.clone(),
         layout: layout.summary(),
         field_radius_mm: layout.field_radius_mm(),
-        patterns: spec.patterns,
+        patterns: if spec.patterns > 0 { spec.patterns } else { patterns.len() },
         patterns_completed: patterns.len(),
         sampling_ratio: spec.sampling_ratio,
         seed: spec.seed,
@@ -488,8 +552,15 @@ fn slice_summary(
     bins: BinSettings,
 ) -> SliceSummary {
     let empty = r.empty_reason.is_some();
-    let metrics = (!empty).then(|| image_metrics(&r.cells, truth));
-    let (rrr, rer) = redundancy(truth);
+    // Without a matching target there is no truth to compare with: metrics stay null.
+    let metrics = (!empty && distance.is_some()).then(|| image_metrics(&r.cells, truth));
+    let (rrr, rer) = match distance {
+        Some(_) => {
+            let (a, b) = redundancy(truth);
+            (Some(a), Some(b))
+        }
+        None => (None, None),
+    };
     let a = bins.offset_s + r.window.first_bin as f64 * bins.bin_width_s;
     let b = bins.offset_s + r.window.end_bin as f64 * bins.bin_width_s;
     SliceSummary {

@@ -122,3 +122,27 @@ fn the_same_seed_repeats_the_run_bit_for_bit() {
         );
     }
 }
+
+#[test]
+fn a_hand_written_minimal_spec_reconstructs_data_recorded_elsewhere() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    run(&request("pentagram", LayoutSpec::retina(8, 40, 25.0), 0.5, 5, dir.path()));
+    let elsewhere = tempfile::tempdir().expect("tempdir");
+    for f in ["patterns.npy", "histograms.npy"] {
+        std::fs::copy(dir.path().join(f), elsewhere.path().join(f)).expect("copy");
+    }
+    let spec = r#"{"layout": {"kind": "retina", "rings": 8, "sectors": 40, "max_radius_mm": 25},
+                   "bins": {"bin_width_s": 1e-10, "bins": 1024, "offset_s": 0}}"#;
+    std::fs::write(elsewhere.path().join("spec.json"), spec).expect("spec");
+    let s = reconstruct_folder(elsewhere.path(), None, None).expect("reconstructs");
+    assert_eq!(s.backend, "external");
+    assert_eq!(s.slices.len(), 1);
+    assert!((s.slices[0].depth_m - 6.0).abs() < 0.02);
+    // No scene, no truth: the metrics are null rather than made up.
+    assert!(s.slices[0].snr_db.is_none() && s.slices[0].rrr.is_none());
+    assert!(elsewhere.path().join("slice_0.png").is_file());
+    // A spec with an unknown field is refused, naming it.
+    std::fs::write(elsewhere.path().join("spec.json"), spec.replace("\"layout\"", "\"layuot\"")).expect("spec");
+    let err = reconstruct_folder(elsewhere.path(), None, None).expect_err("typo");
+    assert!(err.to_string().contains("layuot"), "{err}");
+}

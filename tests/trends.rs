@@ -56,13 +56,10 @@ fn retina_beats_cartesian_in_snr_and_redundancy() {
     let rs = run(&request("pentagram", retina, 0.5, 1, dir.path()));
     let cs = run(&request("pentagram", cartesian, 0.5, 1, dir.path()));
     let (rr, cr) = (&rs.slices[0], &cs.slices[0]);
-    assert!((rr.rrr + rr.rer - 1.0).abs() < 1e-12 && (cr.rrr + cr.rer - 1.0).abs() < 1e-12);
+    let (r_rrr, r_rer) = (rr.rrr.expect("truth"), rr.rer.expect("truth"));
+    let (c_rrr, c_rer) = (cr.rrr.expect("truth"), cr.rer.expect("truth"));
+    assert!((r_rrr + r_rer - 1.0).abs() < 1e-12 && (c_rrr + c_rer - 1.0).abs() < 1e-12);
     // Paper: 0.14 against 0.82. Ours counts every cell the star touches as effective.
-    assert!(
-        rr.rrr < 0.5 * cr.rrr,
-        "RRR retina {} vs cartesian {}",
-        rr.rrr,
-        cr.rrr
-    );
-    assert!(cr.rrr > 0.8);
+    assert!(r_rrr < 0.5 * c_rrr, "RRR retina {r_rrr} vs cartesian {c_rrr}");
+    assert!(c_rrr > 0.8);
 }

@@ -363,3 +363,120 @@ impl BucketDetector for SimDetector {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::Scene;
+    use r3dcgi_drivers::{MirrorSet, Projection};
+
+    fn world() -> (SimWorld, Vec<MirrorSet>) {
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let projection = Projection::fit_field(25.0);
+        // Two cells: the central 40 x 40 mirrors (on the star) and a corner block (background).
+        let mut centre = MirrorSet::new();
+        let mut corner = MirrorSet::new();
+        for r in 364..404u16 {
+            for c in 492..532u16 {
+                centre.push_mirror(r, c);
+            }
+        }
+        for r in 10..20u16 {
+            for c in 10..20u16 {
+                corner.push_mirror(r, c);
+            }
+        }
+        let cells = vec![centre, corner];
+        let bins = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let model = ForwardModel::new(&scene, projection, &cells, bins).expect("model");
+        (SimWorld::new(model, 7, SimTiming::Fast), cells)
+    }
+
+    fn settings() -> PulserSettings {
+        PulserSettings {
+            period_s: 1e-4,
+            pulses_per_trigger: 10,
+            trigger: TriggerSource::Software,
+            width_s: 1e-8,
+            delay_s: 0.0,
+        }
+    }
+
+    #[tokio::test]
+    async fn nothing_is_emitted_unless_armed() {
+        let (world, cells) = world();
+        let mut rig = world.rig();
+        let mut frame = DmdFrame::dark();
+        frame.light_set(&cells[0]);
+        rig.dmd.load_frame(&frame).await.expect("load");
+        rig.dmd.show_loaded().await.expect("show");
+        rig.detector.begin_pattern(0).await.expect("begin");
+        assert!(matches!(rig.pulser.fire().await, Err(PulserError::NotArmed)));
+        assert_eq!(world.pulses_emitted(), 0);
+        rig.pulser.configure(&settings()).await.expect("configure");
+        rig.pulser.arm().await.expect("arm");
+        assert!(rig.pulser.configure(&settings()).await.is_err(), "settings change while armed");
+        rig.pulser.fire().await.expect("fire");
+        assert_eq!(world.pulses_emitted(), 10);
+        let h = rig.detector.end_pattern(0).await.expect("histogram");
+        assert!(h.counts.iter().map(|&c| u64::from(c)).sum::<u64>() > 0);
+        let report = rig.make_safe().await;
+        assert!(report.laser_disarmed && report.dmd_parked && report.errors.is_empty());
+        assert!(!world.is_armed() && world.is_parked());
+        // Make-safe is idempotent.
+        assert!(rig.make_safe().await.laser_disarmed);
+        assert!(matches!(rig.pulser.fire().await, Err(PulserError::NotArmed)));
+    }
+
+    #[tokio::test]
+    async fn light_follows_the_mirrors() {
+        let (world, cells) = world();
+        let mut rig = world.rig();
+        rig.pulser.configure(&settings()).await.expect("configure");
+        rig.pulser.arm().await.expect("arm");
+        let mut total = Vec::new();
+        for (m, lit) in [None, Some(1), Some(0)].into_iter().enumerate() {
+            let mut frame = DmdFrame::dark();
+            if let Some(c) = lit {
+                frame.light_set(&cells[c]);
+            }
+            rig.dmd.load_frame(&frame).await.expect("load");
+            rig.dmd.show_loaded().await.expect("show");
+            rig.detector.begin_pattern(m as u64).await.expect("begin");
+            rig.pulser.fire().await.expect("fire");
+            let h = rig.detector.end_pattern(m as u64).await.expect("end");
+            total.push(h.counts.iter().map(|&c| u64::from(c)).sum::<u64>());
+        }
+        // Dark frame and background cell: background counts only; the star's cell returns light.
+        assert!(total[0] < 5 && total[1] < 5, "{total:?}");
+        assert!(total[2] > 100, "{total:?}");
+        // A histogram asked for the wrong pattern is refused, not made up.
+        rig.detector.begin_pattern(9).await.expect("begin");
+        assert!(matches!(rig.detector.end_pattern(8).await, Err(DetectorError::NotAcquiring { pattern: 8 })));
+    }
+
+    #[tokio::test]
+    async fn a_partly_lit_cell_is_simulated_mirror_by_mirror() {
+        let (world, cells) = world();
+        let mut dmd = SimDmd { world: world.clone() };
+        let mut half = DmdFrame::dark();
+        for (i, (r, c)) in cells[0].mirrors().enumerate() {
+            if i % 2 == 0 {
+                half.set(r, c, true);
+            }
+        }
+        let mut full = DmdFrame::dark();
+        full.light_set(&cells[0]);
+        let w = world.lock();
+        let a = w.model.illuminate_frame(&half).per_target[0];
+        let b = w.model.illuminate_frame(&full).per_target[0];
+        drop(w);
+        assert!(a > 0.4 * b && a < 0.6 * b, "half {a} vs full {b}");
+        dmd.load_frame(&half).await.expect("load");
+        assert!(matches!(SimDmd { world: world.clone() }.show_loaded().await, Ok(())));
+    }
+}

@@ -1,5 +1,5 @@
 //! The physics of one measurement: pulse, beam, Lambertian return and the time-resolved bucket
-//! detector (model.md §3, the corrected forms of the paper's Eqs. 2-7 and 9-14).
+//! detector (the corrected forms of the paper's Eqs. 2-7 and 9-14).
 //!
 //! "Model only what a scene needs": everything that depends on the scene and the layout alone is
 //! computed once in [`ForwardModel::new`] — per target, the detected photons per pulse of every
@@ -549,5 +549,49 @@ mod tests {
         assert_eq!(poisson(f64::NAN, &mut rng), 0);
         let big = poisson(1e9, &mut rng) as f64;
         assert!((big - 1e9).abs() < 1e6);
+    }
+}
+
+#[cfg(test)]
+mod cost_tests {
+    use super::*;
+
+    fn block(r0: u16, c0: u16, n: u16) -> MirrorSet {
+        let mut s = MirrorSet::new();
+        for r in r0..r0 + n {
+            for c in c0..c0 + n {
+                s.push_mirror(r, c);
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn the_model_keeps_only_what_the_scene_needs() {
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let p = Projection::fit_field(25.0);
+        let cells = vec![block(374, 502, 20), block(0, 0, 20), block(700, 1000, 20)];
+        let small = BinSettings { bin_width_s: 100e-12, bins: 1024, offset_s: 0.0 };
+        let large = BinSettings { bin_width_s: 100e-12, bins: 65536, offset_s: 0.0 };
+        let a = ForwardModel::new(&scene, p, &cells, small).expect("model");
+        let b = ForwardModel::new(&scene, p, &cells, large).expect("model");
+        // More empty bins add no modelled bin; cells that see nothing are not in the sums.
+        assert_eq!(a.occupied_bins(), b.occupied_bins());
+        assert!(a.occupied_bins().len() < 200);
+        assert_eq!(a.target_cells(0).len(), 1);
+        assert_eq!(a.target_cells(0)[0].0, 0);
+        let lit = [0b111u64];
+        let mean = a.mean_histogram(&a.illuminate_cells(&lit), 1);
+        let signal: f64 = mean.iter().sum::<f64>() - a.background_per_bin * 1024.0;
+        assert!((signal - a.target_cells(0)[0].1).abs() < 1e-6 * signal);
+    }
+
+    #[test]
+    fn a_return_outside_the_window_is_refused() {
+        let scene = Scene::builtin("paper").expect("scene");
+        let p = Projection::fit_field(40.0);
+        let short = BinSettings { bin_width_s: 100e-12, bins: 500, offset_s: 0.0 };
+        let err = ForwardModel::new(&scene, p, &[], short).expect_err("9 m is beyond 50 ns");
+        assert_eq!(err.kind(), "outside-window");
     }
 }

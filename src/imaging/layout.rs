@@ -1,8 +1,7 @@
 //! Sampling layouts: the retina-like layout (Cartesian fovea + P rings x Q sectors) and the
 //! traditional Cartesian grid, each mapped onto the DMD's mirrors.
 //!
-//! Geometry follows the corrected form of the paper's Eq. 8 (see `model.md` §1 of the project
-//! notes): with `s = sin(pi/Q)` the growth factor is `eps = (1 + s)/(1 - s)` — the paper prints
+//! Geometry follows the corrected form of the paper's Eq. 8: with `s = sin(pi/Q)` the growth factor is `eps = (1 + s)/(1 - s)` — the paper prints
 //! `sin(pi/2)`, which divides by zero — ring `p` (1-based) has centre radius `r1 eps^(p-1)` with
 //! `r1 = r0/(1 - s)` and spans `[r0 eps^(p-1), r0 eps^p)`, and the log-polar coordinate is
 //! `ln r1 + (p-1) ln eps` (the paper prints `+ p - 1`).

@@ -1,4 +1,4 @@
-//! Image-quality metrics against ground truth (model.md §5).
+//! Image-quality metrics against ground truth.
 //!
 //! The paper's `SNR = 10 lg(G_n / (G_n - G_t))` is ill-posed per pixel (its denominator can be
 //! zero or negative and it depends on the arbitrary scale of a correlation image). r3dcgi reports

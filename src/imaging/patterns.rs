@@ -169,6 +169,8 @@ mod tests {
     use super::*;
     use crate::imaging::layout::LayoutSpec;
 
+    const PINNED_SEED1_PATTERN0: [u64; 2] = [7_424_550_030_962_593_201, 38_588_550_763];
+
     #[test]
     fn patterns_are_reproducible_and_random_access() {
         let a = PatternSet::bernoulli(7, 20, 130);
@@ -186,16 +188,11 @@ mod tests {
 
     #[test]
     fn the_bits_of_a_known_seed_do_not_change() {
-        // Pinned so that a dependency upgrade that changed the stream would be noticed: runs
-        // recorded today must reconstruct tomorrow.
-        let mut w = [0u64; 1];
-        bernoulli_pattern(1, 0, 64, &mut w);
-        let again = {
-            let mut rng = ChaCha8Rng::seed_from_u64(1);
-            rng.set_stream(0);
-            rng.next_u64()
-        };
-        assert_eq!(w[0], again);
+        // Pinned: runs recorded today must reconstruct with the same patterns after any
+        // dependency upgrade or on any platform.
+        let mut w = [0u64; 2];
+        bernoulli_pattern(1, 0, 100, &mut w);
+        assert_eq!(w, PINNED_SEED1_PATTERN0);
         let set = PatternSet::bernoulli(1, 2000, 100);
         let ones: usize = set.to_bytes().iter().map(|&b| b as usize).sum();
         let frac = ones as f64 / 200_000.0;
