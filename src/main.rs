@@ -46,6 +46,12 @@ enum Command {
     },
     /// Run a whole simulated acquisition and reconstruction into a run folder.
     Simulate(SimulateArgs),
+    /// List the USB and serial devices the drivers can use, and why one cannot be opened.
+    Devices {
+        /// Print a JSON array instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Recompute every result of a run folder from spec.json, patterns.npy and histograms.npy.
     Reconstruct {
         /// The run folder.
@@ -300,6 +306,27 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }
         Command::Simulate(args) => simulate(args),
+        Command::Devices { json } => {
+            let found = r3dcgi_drivers::discovery::list_devices();
+            if json {
+                outln!("{}", serde_json::to_string_pretty(&found).unwrap_or_default());
+            } else if found.is_empty() {
+                outln!("no D4100 on USB and no serial port found");
+            } else {
+                for d in &found {
+                    let ids = match (d.vid, d.pid) {
+                        (Some(v), Some(p)) => format!(" {v:04x}:{p:04x}"),
+                        _ => String::new(),
+                    };
+                    let state = match &d.reason {
+                        None => "usable".to_owned(),
+                        Some(r) => format!("not usable: {r}"),
+                    };
+                    outln!("{} {}{} {} ({})", d.bus, d.location, ids, d.description.as_deref().unwrap_or(""), state);
+                }
+            }
+            ExitCode::SUCCESS
+        }
         Command::Reconstruct {
             dir,
             method,

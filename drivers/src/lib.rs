@@ -8,6 +8,7 @@
 
 pub mod describe;
 pub mod detector;
+pub mod discovery;
 pub mod dmd;
 pub mod error;
 pub mod pulser;

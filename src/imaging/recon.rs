@@ -10,7 +10,7 @@ use super::layout::Layout;
 use super::patterns::PatternSet;
 use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::physics::{
-    detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
+    beam_radius_mm, detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
 };
 use r3dcgi_sim::Scene;
 use serde::{Deserialize, Serialize};
@@ -207,17 +207,24 @@ pub fn detect_slices(
 pub fn flat_field(layout: &Layout, scene: &Scene, depth_m: f64) -> Vec<f64> {
     let proj = layout.projection();
     let area = proj.mirror_area_mm2();
+    // Everything but the beam's Gaussian is the same for every mirror at this depth; hoisting it
+    // leaves one exponential per mirror.
+    let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, depth_m);
+    let on_axis = detected_per_mm2(scene, 0.0, depth_m) * area;
+    let k = -2.0 / (w * w);
     layout
         .cells()
         .iter()
         .map(|cell| {
-            cell.mirrors
+            let sum: f64 = cell
+                .mirrors
                 .mirrors()
                 .map(|(r, c)| {
                     let (x, y) = proj.mirror_center_mm(r, c);
-                    detected_per_mm2(scene, x.hypot(y), depth_m) * area
+                    (k * (x * x + y * y)).exp()
                 })
-                .sum()
+                .sum();
+            sum * on_axis
         })
         .collect()
 }
