@@ -57,14 +57,20 @@ fn list_usb() -> Vec<FoundDevice> {
                 serial_number: None,
                 description: None,
                 usable: false,
-                reason: Some(format!("cannot enumerate USB devices (is /dev/bus/usb present?): {e}")),
+                reason: Some(format!(
+                    "cannot enumerate USB devices (is /dev/bus/usb present?): {e}"
+                )),
             }]
         }
     };
     let mut out = Vec::new();
     for dev in devices.iter() {
-        let Ok(desc) = dev.device_descriptor() else { continue };
-        if desc.vendor_id() != TI_VENDOR_ID || !matches!(desc.product_id(), D4100_PID_BOOTLOADER | D4100_PID_RUNNING) {
+        let Ok(desc) = dev.device_descriptor() else {
+            continue;
+        };
+        if desc.vendor_id() != TI_VENDOR_ID
+            || !matches!(desc.product_id(), D4100_PID_BOOTLOADER | D4100_PID_RUNNING)
+        {
             continue;
         }
         let location = format!("usb {}-{}", dev.bus_number(), dev.address());
@@ -135,7 +141,9 @@ fn list_serial() -> Vec<FoundDevice> {
             };
             // Opening (exclusively) and closing again tells permission and in-use problems apart
             // from a port that is merely idle.
-            let probe = tokio_serial::new(&p.port_name, 9600).timeout(std::time::Duration::from_millis(50)).open();
+            let probe = tokio_serial::new(&p.port_name, 9600)
+                .timeout(std::time::Duration::from_millis(50))
+                .open();
             let (usable, reason) = match probe {
                 Ok(_) => (true, None),
                 Err(e) => (false, Some(serial_open_reason(&e))),

@@ -13,6 +13,7 @@ pub mod dmd;
 pub mod error;
 pub mod pulser;
 pub mod rig;
+pub mod usb;
 
 pub use describe::{DeviceInfo, DeviceRole, Setting};
 pub use detector::{BinSettings, BucketDetector, DetectorError, Histogram};

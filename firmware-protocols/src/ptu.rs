@@ -332,7 +332,9 @@ impl Header {
 
     /// The tag with this name and array index.
     pub fn tag_at(&self, name: &str, index: i32) -> Option<&Tag> {
-        self.tags.iter().find(|t| t.name == name && t.index == index)
+        self.tags
+            .iter()
+            .find(|t| t.name == name && t.index == index)
     }
 
     fn int(&self, name: &str) -> Result<i64, PtuError> {
@@ -419,7 +421,16 @@ fn parse_tag(bytes: &[u8], offset: usize) -> Result<(Tag, usize), PtuError> {
     let raw = u64::from_le_bytes([
         head[40], head[41], head[42], head[43], head[44], head[45], head[46], head[47],
     ]);
-    let scalar = |value| Ok((Tag { name: name.clone(), index, value }, head_end));
+    let scalar = |value| {
+        Ok((
+            Tag {
+                name: name.clone(),
+                index,
+                value,
+            },
+            head_end,
+        ))
+    };
     match code {
         type_code::EMPTY8 => return scalar(TagValue::Empty),
         type_code::BOOL8 => return scalar(TagValue::Bool(raw != 0)),
@@ -432,7 +443,11 @@ fn parse_tag(bytes: &[u8], offset: usize) -> Result<(Tag, usize), PtuError> {
         | type_code::ANSI_STRING
         | type_code::WIDE_STRING
         | type_code::BINARY_BLOB => {}
-        other => return Err(bad(format!("tag {name:?} has unknown type code 0x{other:08x}"))),
+        other => {
+            return Err(bad(format!(
+                "tag {name:?} has unknown type code 0x{other:08x}"
+            )))
+        }
     }
     if (raw as i64) < 0 {
         return Err(bad(format!(
@@ -777,7 +792,11 @@ impl Decoder {
                 let special = word >> 31 == 1;
                 let time = self.base.saturating_add(u64::from(field));
                 if !special {
-                    let dtime = if t3 { ((word >> 10) & 0x7FFF) as u16 } else { 0 };
+                    let dtime = if t3 {
+                        ((word >> 10) & 0x7FFF) as u16
+                    } else {
+                        0
+                    };
                     return Event::Photon {
                         channel,
                         time,
@@ -817,8 +836,7 @@ impl Decoder {
         let mut rest = chunk;
         if self.pending_len > 0 {
             let take = (4 - self.pending_len).min(rest.len());
-            self.pending[self.pending_len..self.pending_len + take]
-                .copy_from_slice(&rest[..take]);
+            self.pending[self.pending_len..self.pending_len + take].copy_from_slice(&rest[..take]);
             self.pending_len += take;
             rest = &rest[take..];
             if self.pending_len < 4 {
@@ -1135,7 +1153,7 @@ impl Histogrammer {
         let res = config.resolution_s;
         // Work in integer femtoseconds: a float resolution like 6.4e-11 s is not exact, and
         // flooring dtime * 63.99999 / 64 would move photons into the neighbouring bin.
-        if !(res.is_finite() && res >= 0.5e-15 && res <= 1.0) {
+        if !(0.5e-15..=1.0).contains(&res) {
             return Err(PtuError::InvalidInput(format!(
                 "resolution {res} s is not a positive time between 1 fs and 1 s"
             )));
@@ -1518,7 +1536,10 @@ pub fn standard_tags(
             TAG_NUMBER_OF_RECORDS,
             TagValue::Int(i64::try_from(records).unwrap_or(i64::MAX)),
         ),
-        Tag::scalar(TAG_RECORD_TYPE, TagValue::Int(i64::from(record_type.code()))),
+        Tag::scalar(
+            TAG_RECORD_TYPE,
+            TagValue::Int(i64::from(record_type.code())),
+        ),
         Tag::scalar("TTResultFormat_BitsPerRecord", TagValue::Int(32)),
     ]
 }
@@ -1540,4 +1561,1059 @@ pub fn encode_file(
     let mut file = encode_header(&tags)?;
     file.extend_from_slice(&records);
     Ok(file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn preamble() -> Vec<u8> {
+        let mut v = b"PQTTTR\0\x001.0.00\0\0".to_vec();
+        assert_eq!(v.len(), PREAMBLE_LEN);
+        v.shrink_to_fit();
+        v
+    }
+
+    /// A hand-made tag, independent of the encoder, so parser and encoder are not only checked
+    /// against each other.
+    fn raw_tag(name: &str, index: i32, code: u32, value: u64, payload: &[u8]) -> Vec<u8> {
+        let mut v = vec![0u8; IDENT_LEN];
+        v[..name.len()].copy_from_slice(name.as_bytes());
+        v.extend_from_slice(&index.to_le_bytes());
+        v.extend_from_slice(&code.to_le_bytes());
+        v.extend_from_slice(&value.to_le_bytes());
+        v.extend_from_slice(payload);
+        v
+    }
+
+    fn header_end(value: u64) -> Vec<u8> {
+        raw_tag(TAG_HEADER_END, -1, type_code::EMPTY8, value, &[])
+    }
+
+    fn one_tag(code: u32, value: u64, payload: &[u8]) -> Result<Header, PtuError> {
+        let mut v = preamble();
+        v.extend(raw_tag("T", 2, code, value, payload));
+        v.extend(header_end(0));
+        Header::parse(&v)
+    }
+
+    fn value_of(code: u32, value: u64, payload: &[u8]) -> TagValue {
+        let h = one_tag(code, value, payload).expect("tag parses");
+        assert_eq!(h.tags.len(), 1);
+        assert_eq!(h.tags[0].name, "T");
+        assert_eq!(h.tags[0].index, 2);
+        h.tags[0].value.clone()
+    }
+
+    #[test]
+    fn every_fixed_size_tag_type_decodes() {
+        assert_eq!(value_of(type_code::EMPTY8, 77, &[]), TagValue::Empty);
+        assert_eq!(value_of(type_code::BOOL8, 0, &[]), TagValue::Bool(false));
+        assert_eq!(value_of(type_code::BOOL8, 5, &[]), TagValue::Bool(true));
+        assert_eq!(
+            value_of(type_code::INT8, (-3i64) as u64, &[]),
+            TagValue::Int(-3)
+        );
+        assert_eq!(
+            value_of(type_code::BITSET64, 0x8000_0000_0000_0001, &[]),
+            TagValue::BitSet(0x8000_0000_0000_0001)
+        );
+        assert_eq!(
+            value_of(type_code::COLOR8, 0x00FF_8040, &[]),
+            TagValue::Color(0x00FF_8040)
+        );
+        assert_eq!(
+            value_of(type_code::FLOAT8, 6.4e-11f64.to_bits(), &[]),
+            TagValue::Float(6.4e-11)
+        );
+        let dt = value_of(type_code::TDATETIME, 45000.25f64.to_bits(), &[]);
+        assert_eq!(dt, TagValue::DateTime(45000.25));
+        assert_eq!(dt.as_f64(), Some(45000.25));
+    }
+
+    #[test]
+    fn every_variable_size_tag_type_decodes() {
+        let mut floats = Vec::new();
+        for x in [1.5f64, -2.0] {
+            floats.extend_from_slice(&x.to_le_bytes());
+        }
+        assert_eq!(
+            value_of(type_code::FLOAT8_ARRAY, 16, &floats),
+            TagValue::FloatArray(vec![1.5, -2.0])
+        );
+        let ansi = b"Hydra\xe9\0\0";
+        let v = value_of(type_code::ANSI_STRING, 8, ansi);
+        assert_eq!(v, TagValue::AnsiString("Hydra\u{e9}".into()));
+        assert_eq!(v.as_str(), Some("Hydra\u{e9}"));
+        let wide: Vec<u8> = "µs ok\0\0\0"
+            .encode_utf16()
+            .flat_map(u16::to_le_bytes)
+            .collect();
+        assert_eq!(wide.len(), 16);
+        assert_eq!(
+            value_of(type_code::WIDE_STRING, 16, &wide),
+            TagValue::WideString("µs ok".into())
+        );
+        assert_eq!(
+            value_of(type_code::BINARY_BLOB, 8, &[1, 0, 2, 0, 3, 0, 4, 0]),
+            TagValue::Blob(vec![1, 0, 2, 0, 3, 0, 4, 0])
+        );
+        // Zero-length payloads are legal.
+        assert_eq!(
+            value_of(type_code::ANSI_STRING, 0, &[]),
+            TagValue::AnsiString(String::new())
+        );
+    }
+
+    #[test]
+    fn payload_length_is_followed_exactly_even_if_not_a_multiple_of_8() {
+        let mut v = preamble();
+        v.extend(raw_tag("S", -1, type_code::ANSI_STRING, 3, b"ab\0"));
+        v.extend(raw_tag("N", -1, type_code::INT8, 9, &[]));
+        v.extend(header_end(0));
+        let h = Header::parse(&v).expect("parses");
+        assert_eq!(h.tags[0].value, TagValue::AnsiString("ab".into()));
+        assert_eq!(h.tags[1].value, TagValue::Int(9));
+        assert_eq!(h.data_offset, v.len());
+    }
+
+    #[test]
+    fn header_end_value_is_ignored_and_marks_the_data_offset() {
+        let mut v = preamble();
+        v.extend(raw_tag(
+            TAG_RECORD_TYPE,
+            -1,
+            type_code::INT8,
+            0x0101_0304,
+            &[],
+        ));
+        v.extend(header_end(0x7c59_fdeb_0000_0000));
+        let offset = v.len();
+        v.extend_from_slice(&[1, 2, 3, 4]);
+        let h = Header::parse(&v).expect("parses");
+        assert_eq!(h.data_offset, offset);
+        assert_eq!(h.version, "1.0.00");
+        assert_eq!(h.tags.len(), 1);
+        assert_eq!(h.record_type(), Ok(RecordType::HydraHarpV2T3));
+    }
+
+    #[test]
+    fn header_errors() {
+        let e = Header::parse(b"PQHISTO\0").expect_err("not TTTR");
+        assert_eq!(e.kind(), "bad-magic");
+        assert_eq!(
+            Header::parse(b"PQTT"),
+            Err(PtuError::Truncated { offset: 0 })
+        );
+        assert_eq!(Header::parse(b""), Err(PtuError::Truncated { offset: 0 }));
+        // Preamble only: the first tag head is missing.
+        assert_eq!(
+            Header::parse(&preamble()),
+            Err(PtuError::Truncated { offset: 16 })
+        );
+        // No Header_End.
+        let mut v = preamble();
+        v.extend(raw_tag("A", -1, type_code::INT8, 1, &[]));
+        assert_eq!(Header::parse(&v), Err(PtuError::Truncated { offset: 64 }));
+        // Payload cut short.
+        let mut v = preamble();
+        v.extend(raw_tag("S", -1, type_code::ANSI_STRING, 16, b"short"));
+        assert_eq!(Header::parse(&v), Err(PtuError::Truncated { offset: 16 }));
+        // Unknown type code (Int8Array is documented but unsupported).
+        let e = one_tag(0x1001_FFFF, 0, &[]).expect_err("unsupported type");
+        assert!(matches!(e, PtuError::BadTag { offset: 16, .. }), "{e}");
+        assert_eq!(e.kind(), "bad-tag");
+        // Negative payload length.
+        let e = one_tag(type_code::BINARY_BLOB, u64::MAX, &[]).expect_err("negative");
+        assert!(matches!(e, PtuError::BadTag { .. }), "{e}");
+        // Float array with a partial element.
+        let e = one_tag(type_code::FLOAT8_ARRAY, 4, &[0; 4]).expect_err("partial");
+        assert!(matches!(e, PtuError::BadTag { .. }), "{e}");
+        // A payload length past the header cap is refused before waiting for the bytes.
+        let e = one_tag(type_code::BINARY_BLOB, 1 << 40, &[]).expect_err("huge");
+        assert_eq!(e.kind(), "too-large");
+    }
+
+    #[test]
+    fn tag_count_is_capped() {
+        let mut v = preamble();
+        let tag = raw_tag("X", -1, type_code::EMPTY8, 0, &[]);
+        for _ in 0..=MAX_TAGS {
+            v.extend_from_slice(&tag);
+        }
+        v.extend(header_end(0));
+        let e = Header::parse(&v).expect_err("too many tags");
+        assert_eq!(e.kind(), "too-large");
+    }
+
+    #[test]
+    fn lookups_report_missing_and_mistyped_tags() {
+        let h = Header::parse(
+            &encode_header(&[
+                Tag::scalar(TAG_RECORD_TYPE, TagValue::Float(1.0)),
+                Tag::scalar(TAG_NUMBER_OF_RECORDS, TagValue::Int(-1)),
+                Tag::scalar(TAG_GLOBAL_RESOLUTION, TagValue::Int(1)),
+            ])
+            .expect("encodes"),
+        )
+        .expect("parses");
+        assert_eq!(h.record_type().map_err(|e| e.kind()), Err("tag-type"));
+        assert_eq!(h.number_of_records().map_err(|e| e.kind()), Err("tag-type"));
+        assert_eq!(h.global_resolution().map_err(|e| e.kind()), Err("tag-type"));
+        assert_eq!(
+            h.resolution(),
+            Err(PtuError::MissingTag(TAG_RESOLUTION.into()))
+        );
+        let h = Header::parse(
+            &encode_header(&[Tag::scalar(TAG_RECORD_TYPE, TagValue::Int(0x0001_0308))])
+                .expect("encodes"),
+        )
+        .expect("parses");
+        assert_eq!(
+            h.record_type(),
+            Err(PtuError::UnsupportedRecordType(0x0001_0308))
+        );
+        assert_eq!(
+            PtuError::UnsupportedRecordType(0).kind(),
+            "unsupported-record-type"
+        );
+        assert_eq!(PtuError::MissingTag(String::new()).kind(), "missing-tag");
+    }
+
+    #[test]
+    fn tag_at_distinguishes_array_indices() {
+        let h = Header::parse(
+            &encode_header(&[
+                Tag {
+                    name: "Rate".into(),
+                    index: 1,
+                    value: TagValue::Int(40),
+                },
+                Tag {
+                    name: "Rate".into(),
+                    index: 0,
+                    value: TagValue::Int(0),
+                },
+            ])
+            .expect("encodes"),
+        )
+        .expect("parses");
+        assert_eq!(h.tag("Rate").map(|t| t.index), Some(1));
+        assert_eq!(h.tag_at("Rate", 0).and_then(|t| t.value.as_i64()), Some(0));
+        assert!(h.tag_at("Rate", 2).is_none());
+    }
+
+    #[test]
+    fn encode_header_rejects_unwritable_tags() {
+        for name in ["", "a_name_that_is_longer_than_31_bytes", "naïve", "a\0b"] {
+            if name.is_empty() {
+                continue;
+            }
+            let e = encode_header(&[Tag::scalar(name, TagValue::Empty)]).expect_err(name);
+            assert_eq!(e.kind(), "invalid-input");
+        }
+        let e = encode_header(&[Tag::scalar(TAG_HEADER_END, TagValue::Empty)])
+            .expect_err("second Header_End");
+        assert_eq!(e.kind(), "invalid-input");
+        let e = encode_header(&[Tag::scalar("S", TagValue::AnsiString("€".into()))])
+            .expect_err("not latin-1");
+        assert_eq!(e.kind(), "invalid-input");
+    }
+
+    #[test]
+    fn record_type_codes_are_unique_and_round_trip() {
+        for rt in RecordType::ALL {
+            assert_eq!(RecordType::from_code(rt.code()), Ok(rt));
+            assert_eq!(rt.is_t3(), (rt.code() >> 8) & 0xFF == 3, "{}", rt.name());
+        }
+        assert_eq!(RecordType::HydraHarpV1T2.overflow_period(), 33_552_000);
+        assert_eq!(RecordType::HydraHarpV2T2.overflow_period(), 33_554_432);
+        assert_eq!(RecordType::PicoHarpT2.overflow_period(), 210_698_240);
+        assert_eq!(RecordType::PicoHarpT3.overflow_period(), 65_536);
+        assert_eq!(RecordType::GenericT3.overflow_period(), 1024);
+    }
+
+    fn words(rt: RecordType, ws: &[u32]) -> Vec<Event> {
+        let bytes: Vec<u8> = ws.iter().flat_map(|w| w.to_le_bytes()).collect();
+        decode(rt, &bytes).collect()
+    }
+
+    #[test]
+    fn hydraharp_t3_layout_and_overflow_counting() {
+        let photon = (1 << 25) | (100 << 10) | 5;
+        let ofl = |n: u32| 0xFE00_0000 | n;
+        let marker = 0x8000_0000 | (4 << 25) | 7;
+        let ws = [
+            photon,
+            ofl(0),
+            photon,
+            ofl(3),
+            marker,
+            0x8000_0000,
+            0xA800_0000,
+            photon,
+        ];
+        let v2 = words(RecordType::HydraHarpV2T3, &ws);
+        assert_eq!(
+            v2,
+            vec![
+                Event::Photon {
+                    channel: 1,
+                    time: 5,
+                    dtime: 100
+                },
+                Event::Overflow { count: 1 },
+                Event::Photon {
+                    channel: 1,
+                    time: 1024 + 5,
+                    dtime: 100
+                },
+                Event::Overflow { count: 3 },
+                Event::Marker {
+                    mask: 4,
+                    time: 4096 + 7
+                },
+                Event::Invalid { word: 0x8000_0000 },
+                Event::Invalid { word: 0xA800_0000 },
+                Event::Photon {
+                    channel: 1,
+                    time: 4096 + 5,
+                    dtime: 100
+                },
+            ]
+        );
+        // V1: an overflow record is always one overflow, whatever its nsync field says.
+        let v1 = words(RecordType::HydraHarpV1T3, &ws);
+        assert_eq!(v1[3], Event::Overflow { count: 1 });
+        assert_eq!(
+            v1[4],
+            Event::Marker {
+                mask: 4,
+                time: 2048 + 7
+            }
+        );
+        // Channel 63 without the special bit is an ordinary photon.
+        let top = words(
+            RecordType::GenericT3,
+            &[(63 << 25) | (0x7FFF << 10) | 0x3FF],
+        );
+        assert_eq!(
+            top,
+            vec![Event::Photon {
+                channel: 63,
+                time: 1023,
+                dtime: 0x7FFF
+            }]
+        );
+    }
+
+    #[test]
+    fn hydraharp_t2_layout_syncs_and_overflows() {
+        let ws = [
+            (2 << 25) | 12345,
+            0x8000_0000 | 99,
+            0xFE00_0000,
+            0xFE00_0000 | 2,
+            0x8000_0000 | (8 << 25) | 1,
+            0x8000_0000 | (16 << 25),
+        ];
+        let p = 33_554_432u64;
+        assert_eq!(
+            words(RecordType::HydraHarpV2T2, &ws),
+            vec![
+                Event::Photon {
+                    channel: 2,
+                    time: 12345,
+                    dtime: 0
+                },
+                Event::Sync { time: 99 },
+                Event::Overflow { count: 1 },
+                Event::Overflow { count: 2 },
+                Event::Marker {
+                    mask: 8,
+                    time: 3 * p + 1
+                },
+                Event::Invalid {
+                    word: 0x8000_0000 | (16 << 25)
+                },
+            ]
+        );
+        let v1 = words(RecordType::HydraHarpV1T2, &ws);
+        assert_eq!(v1[3], Event::Overflow { count: 1 });
+        assert_eq!(
+            v1[4],
+            Event::Marker {
+                mask: 8,
+                time: 2 * 33_552_000 + 1
+            }
+        );
+    }
+
+    #[test]
+    fn picoharp_layouts() {
+        let t3 = [
+            (2 << 28) | (4095 << 16) | 65535,
+            0xF000_0000 | 17,
+            0xF000_0000 | (2 << 16) | 9,
+            0xF000_0000 | (16 << 16),
+            (1 << 28) | 3,
+        ];
+        assert_eq!(
+            words(RecordType::PicoHarpT3, &t3),
+            vec![
+                Event::Photon {
+                    channel: 2,
+                    time: 65535,
+                    dtime: 4095
+                },
+                Event::Overflow { count: 1 },
+                Event::Marker {
+                    mask: 2,
+                    time: 65536 + 9
+                },
+                Event::Invalid {
+                    word: 0xF000_0000 | (16 << 16)
+                },
+                Event::Photon {
+                    channel: 1,
+                    time: 65536 + 3,
+                    dtime: 0
+                },
+            ]
+        );
+        let t2 = [
+            (1 << 28) | 0x0FFF_FFFF,
+            0xF000_0000 | 0x120,
+            0xF000_0000 | 0x125,
+        ];
+        assert_eq!(
+            words(RecordType::PicoHarpT2, &t2),
+            vec![
+                Event::Photon {
+                    channel: 1,
+                    time: 0x0FFF_FFFF,
+                    dtime: 0
+                },
+                Event::Overflow { count: 1 },
+                // The marker's low 4 bits are its mask, not time.
+                Event::Marker {
+                    mask: 5,
+                    time: 210_698_240 + 0x120
+                },
+            ]
+        );
+    }
+
+    #[test]
+    fn push_handles_records_split_across_chunks() {
+        let rt = RecordType::HydraHarpV2T3;
+        let events = [
+            Event::Photon {
+                channel: 0,
+                time: 3,
+                dtime: 7,
+            },
+            Event::Marker {
+                mask: 1,
+                time: 2000,
+            },
+            Event::Photon {
+                channel: 1,
+                time: 5000,
+                dtime: 9,
+            },
+        ];
+        let bytes = encode_records(rt, &events).expect("encodes");
+        let whole: Vec<Event> = decode(rt, &bytes).collect();
+        for split_a in 0..=bytes.len() {
+            for split_b in split_a..=bytes.len() {
+                let mut d = Decoder::new(rt);
+                let mut got = Vec::new();
+                for part in [
+                    &bytes[..split_a],
+                    &bytes[split_a..split_b],
+                    &bytes[split_b..],
+                ] {
+                    d.push(part, |e| {
+                        got.push(e);
+                        Ok::<(), ()>(())
+                    })
+                    .expect("sink never fails");
+                }
+                assert_eq!(got, whole);
+                assert_eq!(d.finish(), Ok(()));
+            }
+        }
+        let mut d = Decoder::new(rt);
+        d.push(&bytes[..6], |_| Ok::<(), ()>(())).expect("ok");
+        assert_eq!(d.pending_bytes(), 2);
+        assert_eq!(d.finish(), Err(PtuError::Truncated { offset: 4 }));
+        let mut it = decode(rt, &bytes[..6]);
+        assert_eq!(it.len(), 1);
+        assert!(it.next().is_some());
+        assert_eq!(it.remainder().len(), 2);
+    }
+
+    #[test]
+    fn encoder_inserts_overflows() {
+        let rt = RecordType::HydraHarpV2T3;
+        let bytes = encode_records(
+            rt,
+            &[Event::Photon {
+                channel: 0,
+                time: 1024 * 2000 + 3,
+                dtime: 0,
+            }],
+        )
+        .expect("encodes");
+        let got: Vec<Event> = decode(rt, &bytes).collect();
+        assert_eq!(
+            got,
+            vec![
+                Event::Overflow { count: 1023 },
+                Event::Overflow { count: 977 },
+                Event::Photon {
+                    channel: 0,
+                    time: 1024 * 2000 + 3,
+                    dtime: 0
+                },
+            ]
+        );
+        let rt = RecordType::HydraHarpV1T3;
+        let bytes = encode_records(
+            rt,
+            &[Event::Marker {
+                mask: 2,
+                time: 1024 * 3,
+            }],
+        )
+        .expect("encodes");
+        assert_eq!(bytes.len(), 16);
+    }
+
+    #[test]
+    fn encoder_errors() {
+        let e = |rt, evs: &[Event]| encode_records(rt, evs).map(|_| ()).map_err(|e| e.kind());
+        let hh = RecordType::HydraHarpV2T3;
+        let ph = RecordType::PicoHarpT3;
+        let photon = |time| Event::Photon {
+            channel: 0,
+            time,
+            dtime: 0,
+        };
+        assert_eq!(e(hh, &[photon(5), photon(4)]), Err("invalid-input"));
+        assert_eq!(
+            e(
+                hh,
+                &[Event::Photon {
+                    channel: 64,
+                    time: 0,
+                    dtime: 0
+                }]
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            e(
+                ph,
+                &[Event::Photon {
+                    channel: 15,
+                    time: 0,
+                    dtime: 0
+                }]
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            e(
+                ph,
+                &[Event::Photon {
+                    channel: 1,
+                    time: 0,
+                    dtime: 4096
+                }]
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            e(
+                RecordType::GenericT2,
+                &[Event::Photon {
+                    channel: 1,
+                    time: 0,
+                    dtime: 1
+                }]
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            e(hh, &[Event::Marker { mask: 0, time: 0 }]),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            e(hh, &[Event::Marker { mask: 16, time: 0 }]),
+            Err("invalid-input")
+        );
+        assert_eq!(e(hh, &[Event::Sync { time: 0 }]), Err("invalid-input"));
+        assert_eq!(e(hh, &[Event::Overflow { count: 0 }]), Err("invalid-input"));
+        assert_eq!(
+            e(hh, &[Event::Overflow { count: 1024 }]),
+            Err("invalid-input")
+        );
+        assert_eq!(e(ph, &[Event::Overflow { count: 2 }]), Err("invalid-input"));
+        assert_eq!(
+            e(hh, &[Event::Overflow { count: 1 }, photon(5)]),
+            Err("invalid-input")
+        );
+        assert_eq!(e(hh, &[Event::Invalid { word: 0 }]), Err("invalid-input"));
+        assert_eq!(e(hh, &[Event::Invalid { word: 0x8000_0000 }]), Ok(()));
+        // A gap that needs more overflow records than the cap allows.
+        assert_eq!(e(ph, &[photon(u64::MAX / 2)]), Err("too-large"));
+    }
+
+    #[test]
+    fn summary_counts_a_synthetic_file() {
+        let rt = RecordType::PicoHarpT3;
+        let file = encode_file(
+            rt,
+            1e-7,
+            4e-12,
+            &[
+                Event::Photon {
+                    channel: 1,
+                    time: 10,
+                    dtime: 5,
+                },
+                Event::Marker {
+                    mask: 4,
+                    time: 70_000,
+                },
+                Event::Photon {
+                    channel: 2,
+                    time: 140_000,
+                    dtime: 6,
+                },
+                Event::Photon {
+                    channel: 2,
+                    time: 140_001,
+                    dtime: 6,
+                },
+            ],
+        )
+        .expect("encodes");
+        let s = summarize(&file).expect("summarises");
+        assert_eq!(s.record_type, "PicoHarp T3");
+        assert_eq!(s.record_type_code, 0x0001_0303);
+        assert_eq!(s.global_resolution_s, Some(1e-7));
+        assert_eq!(s.resolution_s, Some(4e-12));
+        assert_eq!(s.header_records, Some(6));
+        assert_eq!(s.counts.records, 6);
+        assert_eq!(s.counts.photons, 3);
+        assert_eq!(
+            s.counts.photons_per_channel,
+            BTreeMap::from([(1, 1), (2, 2)])
+        );
+        assert_eq!(s.counts.overflow_records, 2);
+        assert_eq!(s.counts.overflows, 2);
+        assert_eq!(s.counts.markers_per_mask, BTreeMap::from([(4, 1)]));
+        assert_eq!(s.counts.last_photon_time, Some(140_001));
+        assert_eq!(s.trailing_bytes, 0);
+        let mut cut = file.clone();
+        cut.pop();
+        assert_eq!(summarize(&cut).map(|s| s.trailing_bytes), Ok(3));
+    }
+
+    fn t3_file(events: &[Event]) -> Vec<u8> {
+        encode_file(RecordType::HydraHarpV2T3, 1e-7, 16e-12, events).expect("encodes")
+    }
+
+    #[test]
+    fn histograms_follow_markers_window_and_channels() {
+        let p = |channel, time, dtime| Event::Photon {
+            channel,
+            time,
+            dtime,
+        };
+        let file = t3_file(&[
+            p(0, 1, 10),                        // before the first marker
+            Event::Marker { mask: 8, time: 2 }, // not a pattern marker
+            p(0, 2, 10),                        // still before the first pattern
+            Event::Marker { mask: 4, time: 3 }, // pattern 0
+            p(0, 3, 0),                         // bin 0 after the offset? no: below offset
+            p(0, 3, 2),                         // 32 ps - 16 ps offset = 16 ps -> bin 0
+            p(0, 4, 3),                         // 48 - 16 = 32 ps -> bin 1
+            p(1, 5, 3),                         // other channel
+            p(0, 6, 9),                         // 144 - 16 = 128 ps -> bin 4: outside (4 bins)
+            Event::Marker {
+                mask: 12,
+                time: 5000,
+            }, // pattern 1 (mask has bit 4)
+            p(0, 5001, 8),                      // 112 ps -> bin 3
+            p(0, 5001, 8),
+        ]);
+        let mut cfg = HistogramConfig::new(4, 32, 4, 16e-12);
+        cfg.offset_ps = 16;
+        cfg.channels = 1;
+        let h = histogram_file(&file, &cfg).expect("histograms");
+        assert_eq!(h.patterns(), 2);
+        assert_eq!(h.pattern_starts, vec![3, 5000]);
+        assert_eq!(h.pattern(0), Some(&[1u32, 1, 0, 0][..]));
+        assert_eq!(h.pattern(1), Some(&[0u32, 0, 0, 2][..]));
+        assert_eq!(h.pattern(2), None);
+        assert_eq!(h.to_nested(), vec![vec![1, 1, 0, 0], vec![0, 0, 0, 2]]);
+        assert_eq!(h.dropped_before_first_marker, 2);
+        assert_eq!(h.dropped_outside_window, 2);
+        assert_eq!(h.dropped_other_channels, 1);
+        assert_eq!(h.photons_binned, 4);
+    }
+
+    #[test]
+    fn histogram_configuration_and_caps() {
+        let kind = |rt, cfg: &HistogramConfig| {
+            Histogrammer::new(rt, cfg).map(|_| ()).map_err(|e| e.kind())
+        };
+        let hh = RecordType::HydraHarpV2T3;
+        let ok = HistogramConfig::new(1, 16, 16, 16e-12);
+        assert_eq!(kind(hh, &ok), Ok(()));
+        assert_eq!(kind(RecordType::HydraHarpV2T2, &ok), Err("invalid-input"));
+        assert_eq!(
+            kind(
+                hh,
+                &HistogramConfig {
+                    marker_mask: 0,
+                    ..ok.clone()
+                }
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            kind(
+                hh,
+                &HistogramConfig {
+                    bin_width_ps: 0,
+                    ..ok.clone()
+                }
+            ),
+            Err("invalid-input")
+        );
+        assert_eq!(
+            kind(
+                hh,
+                &HistogramConfig {
+                    bins: 0,
+                    ..ok.clone()
+                }
+            ),
+            Err("too-large")
+        );
+        assert_eq!(
+            kind(
+                hh,
+                &HistogramConfig {
+                    bins: MAX_BINS + 1,
+                    ..ok.clone()
+                }
+            ),
+            Err("too-large")
+        );
+        assert_eq!(
+            kind(
+                hh,
+                &HistogramConfig {
+                    max_patterns: MAX_PATTERNS + 1,
+                    ..ok.clone()
+                }
+            ),
+            Err("too-large")
+        );
+        for res in [0.0, -1e-12, f64::NAN, f64::INFINITY, 2.0] {
+            assert_eq!(
+                kind(
+                    hh,
+                    &HistogramConfig {
+                        resolution_s: res,
+                        ..ok.clone()
+                    }
+                ),
+                Err("invalid-input")
+            );
+        }
+        // Pattern cap: the third marker fails, and the failure sticks.
+        let markers: Vec<Event> = (0..3).map(|t| Event::Marker { mask: 1, time: t }).collect();
+        let bytes = encode_records(hh, &markers).expect("encodes");
+        let mut h = Histogrammer::new(
+            hh,
+            &HistogramConfig {
+                max_patterns: 2,
+                ..ok.clone()
+            },
+        )
+        .expect("valid");
+        assert_eq!(h.push(&bytes).map_err(|e| e.kind()), Err("too-large"));
+        assert_eq!(h.patterns(), 2);
+        assert_eq!(h.push(&[]).map_err(|e| e.kind()), Err("too-large"));
+        assert_eq!(h.finish().map_err(|e| e.kind()), Err("too-large"));
+        // Cell cap: bins x patterns above MAX_HISTOGRAM_CELLS.
+        let mut h = Histogrammer::new(
+            hh,
+            &HistogramConfig {
+                bins: MAX_BINS,
+                ..ok.clone()
+            },
+        )
+        .expect("valid");
+        let many: Vec<Event> = (0..=(MAX_HISTOGRAM_CELLS / MAX_BINS) as u64)
+            .map(|t| Event::Marker { mask: 1, time: t })
+            .collect();
+        let bytes = encode_records(hh, &many).expect("encodes");
+        assert_eq!(h.push(&bytes).map_err(|e| e.kind()), Err("too-large"));
+        // A stream that ends inside a record.
+        let mut h = Histogrammer::new(hh, &ok).expect("valid");
+        h.push(&[1, 2, 3]).expect("partial record is buffered");
+        assert_eq!(h.finish(), Err(PtuError::Truncated { offset: 0 }));
+    }
+
+    // ---- property tests -------------------------------------------------------------------
+
+    fn max_channel(rt: RecordType) -> u8 {
+        match rt.family() {
+            Family::PicoT2 | Family::PicoT3 => 14,
+            _ => 63,
+        }
+    }
+
+    fn max_dtime(rt: RecordType) -> u16 {
+        match rt.family() {
+            Family::PicoT3 => 0x0FFF,
+            Family::HydraT3 => 0x7FFF,
+            _ => 0,
+        }
+    }
+
+    /// Turns raw draws into a valid, time-ordered event sequence for `rt`.
+    fn make_events(rt: RecordType, raw: &[(u8, u64, u8, u8, u16)]) -> Vec<Event> {
+        let period = rt.overflow_period();
+        let mut t = 0u64;
+        raw.iter()
+            .map(|&(sel, gap, kind, a, d)| {
+                t += match sel % 4 {
+                    0 => gap % 16,
+                    1 => gap % (2 * period),
+                    2 => gap % (300 * period),
+                    _ => 0,
+                };
+                match kind % 3 {
+                    1 => Event::Marker {
+                        mask: 1 + a % 15,
+                        time: t,
+                    },
+                    2 if rt.family() == Family::HydraT2 => Event::Sync { time: t },
+                    _ => Event::Photon {
+                        channel: a % (max_channel(rt) + 1),
+                        time: t,
+                        dtime: if max_dtime(rt) == 0 {
+                            0
+                        } else {
+                            d % (max_dtime(rt) + 1)
+                        },
+                    },
+                }
+            })
+            .collect()
+    }
+
+    fn record_type() -> impl Strategy<Value = RecordType> {
+        (0..RecordType::ALL.len()).prop_map(|i| RecordType::ALL[i])
+    }
+
+    proptest! {
+        #[test]
+        fn header_parse_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+            let _ = Header::parse(&bytes);
+            let _ = summarize(&bytes);
+        }
+
+        #[test]
+        fn header_parse_never_panics_after_a_valid_preamble(
+            tail in proptest::collection::vec(any::<u8>(), 0..600),
+        ) {
+            let mut v = preamble();
+            v.extend(tail);
+            let _ = Header::parse(&v);
+            let _ = summarize(&v);
+        }
+
+        #[test]
+        fn mutated_headers_never_panic(
+            flips in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..8),
+        ) {
+            let mut v = encode_header(&[
+                Tag::scalar("S", TagValue::AnsiString("hello".into())),
+                Tag::scalar("W", TagValue::WideString("wide".into())),
+                Tag::scalar("F", TagValue::FloatArray(vec![1.0, 2.0])),
+                Tag::scalar("B", TagValue::Blob(vec![9; 8])),
+            ]).expect("encodes");
+            for (at, b) in flips {
+                let i = at % v.len();
+                v[i] ^= b;
+            }
+            let _ = Header::parse(&v);
+        }
+
+        #[test]
+        fn decoding_arbitrary_records_never_panics(
+            rt in record_type(),
+            bytes in proptest::collection::vec(any::<u8>(), 0..2000),
+            cut in any::<usize>(),
+        ) {
+            let mut counts = EventCounts::default();
+            for e in decode(rt, &bytes) {
+                counts.add(&e);
+            }
+            prop_assert_eq!(counts.records, (bytes.len() / 4) as u64);
+            if rt.is_t3() {
+                let mut cfg = HistogramConfig::new(0x5, 7, 64, 3e-12);
+                cfg.max_patterns = 50;
+                let mut h = Histogrammer::new(rt, &cfg).expect("valid config");
+                let cut = cut % (bytes.len() + 1);
+                let _ = h.push(&bytes[..cut]);
+                let _ = h.push(&bytes[cut..]);
+                let _ = h.finish();
+            }
+        }
+
+        #[test]
+        fn encode_decode_round_trip_with_inserted_overflows(
+            rt in record_type(),
+            raw in proptest::collection::vec(
+                (any::<u8>(), any::<u64>(), any::<u8>(), any::<u8>(), any::<u16>()), 0..60),
+        ) {
+            let events = make_events(rt, &raw);
+            let bytes = encode_records(rt, &events).expect("valid events encode");
+            let decoded: Vec<Event> = decode(rt, &bytes)
+                .filter(|e| !matches!(e, Event::Overflow { .. }))
+                .collect();
+            let expected: Vec<Event> = events
+                .iter()
+                .map(|&e| match (rt, e) {
+                    // PicoHarp T2 keeps the marker mask in the time field's low 4 bits.
+                    (RecordType::PicoHarpT2, Event::Marker { mask, time }) => {
+                        Event::Marker { mask, time: time & !0xF }
+                    }
+                    _ => e,
+                })
+                .collect();
+            prop_assert_eq!(decoded, expected);
+        }
+
+        #[test]
+        fn explicit_overflows_round_trip_exactly(
+            rt in record_type(),
+            steps in proptest::collection::vec((any::<bool>(), any::<u32>(), any::<u64>(), any::<u8>()), 0..60),
+        ) {
+            let period = rt.overflow_period();
+            let mut base = 0u64;
+            let mut last = 0u64;
+            let mut events = Vec::new();
+            for (is_ofl, n, rel, a) in steps {
+                if is_ofl {
+                    let count = 1 + n % rt.max_overflow_count();
+                    base += period * u64::from(count);
+                    events.push(Event::Overflow { count });
+                    continue;
+                }
+                let mut time = (base + rel % period).max(last);
+                let mut marker = a % 2 == 1;
+                if marker && rt == RecordType::PicoHarpT2 {
+                    // Only multiples of 16 survive the mask-in-time encoding; the base and the
+                    // period are multiples of 16, so rounding up stays in the window or hits
+                    // its end exactly.
+                    time = time.div_ceil(16) * 16;
+                    if time >= base + period {
+                        time = last.max(base);
+                        marker = false;
+                    }
+                }
+                last = time;
+                events.push(if marker {
+                    Event::Marker { mask: 1 + a % 15, time }
+                } else {
+                    Event::Photon { channel: a % (max_channel(rt) + 1), time, dtime: 0 }
+                });
+            }
+            let bytes = encode_records(rt, &events).expect("valid events encode");
+            prop_assert_eq!(bytes.len(), events.len() * 4);
+            let decoded: Vec<Event> = decode(rt, &bytes).collect();
+            prop_assert_eq!(decoded, events);
+        }
+
+        #[test]
+        fn tags_round_trip(
+            tags in proptest::collection::vec(tag_strategy(), 0..12),
+        ) {
+            let bytes = encode_header(&tags).expect("encodes");
+            prop_assert_eq!(bytes.len() % 8, 0);
+            let h = Header::parse(&bytes).expect("parses");
+            prop_assert_eq!(h.data_offset, bytes.len());
+            prop_assert_eq!(h.tags, tags);
+        }
+
+        #[test]
+        fn chunked_histogramming_equals_one_shot(
+            raw in proptest::collection::vec(
+                (any::<u8>(), any::<u64>(), any::<u8>(), any::<u8>(), any::<u16>()), 0..80),
+            cuts in proptest::collection::vec(any::<usize>(), 0..6),
+        ) {
+            let rt = RecordType::HydraHarpV2T3;
+            let bytes = encode_records(rt, &make_events(rt, &raw)).expect("encodes");
+            let mut cfg = HistogramConfig::new(0b0110, 500, 80, 16e-12);
+            cfg.offset_ps = 1000;
+            let mut one = Histogrammer::new(rt, &cfg).expect("valid");
+            one.push(&bytes).expect("fits");
+            let one = one.finish().expect("whole records");
+            let mut cuts: Vec<usize> = cuts.into_iter().map(|c| c % (bytes.len() + 1)).collect();
+            cuts.sort_unstable();
+            let mut many = Histogrammer::new(rt, &cfg).expect("valid");
+            let mut prev = 0;
+            for c in cuts.into_iter().chain(std::iter::once(bytes.len())) {
+                many.push(&bytes[prev..c]).expect("fits");
+                prev = c;
+            }
+            let many = many.finish().expect("whole records");
+            prop_assert_eq!(&one, &many);
+            let photons = decode(rt, &bytes)
+                .filter(|e| matches!(e, Event::Photon { .. }))
+                .count() as u64;
+            prop_assert_eq!(
+                one.photons_binned + one.dropped_before_first_marker + one.dropped_outside_window,
+                photons
+            );
+        }
+    }
+
+    fn tag_strategy() -> impl Strategy<Value = Tag> {
+        let name = "[A-Za-z_][A-Za-z0-9_]{0,30}";
+        let latin1 = proptest::collection::vec(1u8..=255, 0..20)
+            .prop_map(|b| b.into_iter().map(char::from).collect::<String>());
+        let wide = "[^\u{0}]{0,12}";
+        let finite = -1e300f64..1e300;
+        let value = prop_oneof![
+            Just(TagValue::Empty),
+            any::<bool>().prop_map(TagValue::Bool),
+            any::<i64>().prop_map(TagValue::Int),
+            any::<u64>().prop_map(TagValue::BitSet),
+            any::<u64>().prop_map(TagValue::Color),
+            finite.clone().prop_map(TagValue::Float),
+            finite.clone().prop_map(TagValue::DateTime),
+            proptest::collection::vec(finite, 0..5).prop_map(TagValue::FloatArray),
+            latin1.prop_map(TagValue::AnsiString),
+            wide.prop_map(TagValue::WideString),
+            proptest::collection::vec(any::<[u8; 8]>(), 0..4)
+                .prop_map(|b| TagValue::Blob(b.concat())),
+        ];
+        (name, -1i32..100, value)
+            .prop_filter("Header_End is reserved", |(n, _, _)| n != TAG_HEADER_END)
+            .prop_map(|(name, index, value)| Tag { name, index, value })
+    }
 }

@@ -1427,7 +1427,10 @@ fn scan(buf: &[u8], max_payload: u32) -> Step {
             },
         );
     }
-    Step::Frame(total, decode_body(&header, body.get(HEADER_LEN..).unwrap_or(&[])))
+    Step::Frame(
+        total,
+        decode_body(&header, body.get(HEADER_LEN..).unwrap_or(&[])),
+    )
 }
 
 fn decode_body(header: &Header, payload: &[u8]) -> Result<Frame, TbdError> {
@@ -1438,11 +1441,10 @@ fn decode_body(header: &Header, payload: &[u8]) -> Result<Frame, TbdError> {
             seq: header.seq,
         });
     }
-    let frame_type =
-        FrameType::from_code(header.frame_type).ok_or(TbdError::UnknownFrameType {
-            frame_type: header.frame_type,
-            seq: header.seq,
-        })?;
+    let frame_type = FrameType::from_code(header.frame_type).ok_or(TbdError::UnknownFrameType {
+        frame_type: header.frame_type,
+        seq: header.seq,
+    })?;
     let message =
         parse_payload(frame_type, payload).map_err(|e| e.at(header.frame_type, header.seq))?;
     Ok(Frame {
@@ -1650,27 +1652,1238 @@ pub fn frames_missed(previous_seq: u32, seq: u32) -> u32 {
 }
 
 #[cfg(test)]
-mod scratch {
+mod tests {
     use super::*;
-    #[test]
-    fn print_examples() {
-        let ex = vec![
-            Frame::new(1, Message::Identify),
-            Frame::new(2, Message::Configure(Configure { bin_width_ps: 250, bins: 4, offset_ps: 1_000_000, clock: PatternClock::Internal, dwell_ns: 50_000 })),
-            Frame::new(3, Message::Start(Start { first_pattern: 0, pattern_count: 2 })),
-            Frame::new(4, Message::Stop),
-            Frame::new(5, Message::Open(PatternCommand { pattern: 7 })),
-            Frame::new(6, Message::Close(PatternCommand { pattern: 7 })),
-            Frame::new(0, Message::Ack(Ack { command_seq: 2, command: 0x02 })),
-            Frame::new(1, Message::Nack(Nack { command_seq: 3, command: 0x03, code: NackCode::NotConfigured, detail: 0 })),
-            Frame::new(2, Message::Identity(Identity { max_bins: 4096, min_bin_width_ps: 25, max_bin_width_ps: 1_000_000, firmware: FirmwareVersion { major: 1, minor: 2, patch: 3 }, vendor: "r3d".into(), model: "TBD-E".into(), serial: "0001".into() })),
-            Frame::new(3, Message::Histogram(Histogram { pattern_index: 7, bin_width_ps: 250, offset_ps: 1_000_000, flags: HistogramFlags::SATURATED, dropped: 0, sync_count: 40, counts: vec![1, 0, 65535, 2] })),
-            Frame::new(4, Message::Status(Status { state: DeviceState::Running, reason: StatusReason::Heartbeat, fault: FaultCode::None, buffered: 1, next_pattern: 8, dropped_total: 0 })),
-        ];
-        for f in ex {
-            let b = f.encode().expect("enc");
-            let s: Vec<String> = b.iter().map(|x| format!("{x:02x}")).collect();
-            println!("{:?} len {}\n{}", f.message.frame_type(), b.len(), s.join(" "));
+    use proptest::prelude::*;
+
+    // ---- helpers ------------------------------------------------------------------------------
+
+    /// Bytes from the space-separated hex of the README's examples.
+    fn hex(s: &str) -> Vec<u8> {
+        s.split_whitespace()
+            .map(|b| u8::from_str_radix(b, 16).expect("hex byte"))
+            .collect()
+    }
+
+    /// A frame with arbitrary header fields and payload but correct CRCs, for content the
+    /// encoder refuses to produce.
+    fn raw_frame(version: u8, frame_type: u8, seq: u32, payload: &[u8]) -> Vec<u8> {
+        let mut out = MAGIC.to_vec();
+        out.push(version);
+        out.push(frame_type);
+        out.extend_from_slice(&[0, 0]);
+        out.extend_from_slice(&seq.to_le_bytes());
+        out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        let hcrc = crc32(&out);
+        out.extend_from_slice(&hcrc.to_le_bytes());
+        out.extend_from_slice(payload);
+        let fcrc = crc32(&out);
+        out.extend_from_slice(&fcrc.to_le_bytes());
+        out
+    }
+
+    fn enc(frame: &Frame) -> Vec<u8> {
+        frame.encode().expect("valid frame encodes")
+    }
+
+    /// Pushes `bytes` cut at `cuts` (offsets, any order, out-of-range ones clamped) and drains
+    /// after every push, checking the buffering bound each time.
+    fn decode_chunked(
+        dec: &mut TbdDecoder,
+        bytes: &[u8],
+        cuts: &[usize],
+    ) -> (Vec<Frame>, Vec<TbdError>) {
+        let mut points: Vec<usize> = cuts.iter().map(|&c| c.min(bytes.len())).collect();
+        points.push(0);
+        points.push(bytes.len());
+        points.sort_unstable();
+        let mut frames = Vec::new();
+        let mut errors = Vec::new();
+        for w in points.windows(2) {
+            dec.push(&bytes[w[0]..w[1]]);
+            while let Some(r) = dec.next_frame() {
+                match r {
+                    Ok(f) => frames.push(f),
+                    Err(e) => errors.push(e),
+                }
+            }
+            assert!(
+                dec.buffered() < MAX_FRAME_LEN,
+                "buffered {}",
+                dec.buffered()
+            );
         }
+        (frames, errors)
+    }
+
+    fn decode_all(bytes: &[u8]) -> (Vec<Frame>, Vec<TbdError>) {
+        decode_chunked(&mut TbdDecoder::new(), bytes, &[])
+    }
+
+    fn configure() -> Configure {
+        Configure {
+            bin_width_ps: 250,
+            bins: 4,
+            offset_ps: 1_000_000,
+            clock: PatternClock::Internal,
+            dwell_ns: 50_000,
+        }
+    }
+
+    fn histogram() -> Histogram {
+        Histogram {
+            pattern_index: 7,
+            bin_width_ps: 250,
+            offset_ps: 1_000_000,
+            flags: HistogramFlags::SATURATED,
+            dropped: 0,
+            sync_count: 40,
+            counts: vec![1, 0, 65_535, 2],
+        }
+    }
+
+    // ---- CRC ------------------------------------------------------------------------------------
+
+    #[test]
+    fn crc32_matches_the_standard_check_value() {
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crc32(b""), 0);
+    }
+
+    // ---- golden bytes (the README's examples, byte for byte) -------------------------------------
+
+    fn assert_golden(frame: Frame, golden: &str) {
+        let bytes = hex(golden);
+        assert_eq!(enc(&frame), bytes, "{:?}", frame.message.frame_type());
+        let (frames, errors) = decode_all(&bytes);
+        assert!(errors.is_empty(), "{errors:?}");
+        assert_eq!(frames, vec![frame]);
+    }
+
+    #[test]
+    fn golden_identify() {
+        assert_golden(
+            Frame::new(1, Message::Identify),
+            "54 42 44 f1 01 01 00 00 01 00 00 00 00 00 00 00 97 6e 32 9b
+             1c df 44 21",
+        );
+    }
+
+    #[test]
+    fn golden_configure() {
+        assert_golden(
+            Frame::new(2, Message::Configure(configure())),
+            "54 42 44 f1 01 02 00 00 02 00 00 00 18 00 00 00 05 70 f2 19
+             fa 00 00 00 04 00 00 00 40 42 0f 00 00 00 00 00 50 c3 00 00 02 00 00 00
+             22 d4 3e 37",
+        );
+    }
+
+    #[test]
+    fn golden_start() {
+        assert_golden(
+            Frame::new(
+                3,
+                Message::Start(Start {
+                    first_pattern: 0,
+                    pattern_count: 2,
+                }),
+            ),
+            "54 42 44 f1 01 03 00 00 03 00 00 00 10 00 00 00 b4 87 62 d1
+             00 00 00 00 00 00 00 00 02 00 00 00 00 00 00 00
+             f0 9c f0 4d",
+        );
+    }
+
+    #[test]
+    fn golden_stop() {
+        assert_golden(
+            Frame::new(4, Message::Stop),
+            "54 42 44 f1 01 04 00 00 04 00 00 00 00 00 00 00 b1 cc 85 a2
+             1c df 44 21",
+        );
+    }
+
+    #[test]
+    fn golden_open() {
+        assert_golden(
+            Frame::new(5, Message::Open(PatternCommand { pattern: 7 })),
+            "54 42 44 f1 01 05 00 00 05 00 00 00 08 00 00 00 00 3b 15 6a
+             07 00 00 00 00 00 00 00
+             76 cf 10 71",
+        );
+    }
+
+    #[test]
+    fn golden_close() {
+        assert_golden(
+            Frame::new(6, Message::Close(PatternCommand { pattern: 7 })),
+            "54 42 44 f1 01 06 00 00 06 00 00 00 08 00 00 00 e2 5a 78 7d
+             07 00 00 00 00 00 00 00
+             76 cf 10 71",
+        );
+    }
+
+    #[test]
+    fn golden_ack() {
+        assert_golden(
+            Frame::new(
+                0,
+                Message::Ack(Ack {
+                    command_seq: 2,
+                    command: 0x02,
+                }),
+            ),
+            "54 42 44 f1 01 81 00 00 00 00 00 00 08 00 00 00 79 73 cd e5
+             02 00 00 00 02 00 00 00
+             99 09 f9 93",
+        );
+    }
+
+    #[test]
+    fn golden_nack() {
+        assert_golden(
+            Frame::new(
+                1,
+                Message::Nack(Nack {
+                    command_seq: 3,
+                    command: 0x03,
+                    code: NackCode::NotConfigured,
+                    detail: 0,
+                }),
+            ),
+            "54 42 44 f1 01 82 00 00 01 00 00 00 0c 00 00 00 b1 82 e7 3f
+             03 00 00 00 03 05 00 00 00 00 00 00
+             e1 b1 92 47",
+        );
+    }
+
+    #[test]
+    fn golden_identity() {
+        assert_golden(
+            Frame::new(
+                2,
+                Message::Identity(Identity {
+                    max_bins: 4096,
+                    min_bin_width_ps: 25,
+                    max_bin_width_ps: 1_000_000,
+                    firmware: FirmwareVersion {
+                        major: 1,
+                        minor: 2,
+                        patch: 3,
+                    },
+                    vendor: "r3d".into(),
+                    model: "TBD-E".into(),
+                    serial: "0001".into(),
+                }),
+            ),
+            "54 42 44 f1 01 83 00 00 02 00 00 00 1f 00 00 00 e3 a2 4a 32
+             00 10 00 00 19 00 00 00 40 42 0f 00 01 02 03 00
+             03 72 33 64 05 54 42 44 2d 45 04 30 30 30 31
+             f7 29 24 ee",
+        );
+    }
+
+    #[test]
+    fn golden_histogram() {
+        assert_golden(
+            Frame::new(3, Message::Histogram(histogram())),
+            "54 42 44 f1 01 84 00 00 03 00 00 00 38 00 00 00 79 20 3e ea
+             07 00 00 00 00 00 00 00 fa 00 00 00 04 00 00 00 40 42 0f 00 00 00 00 00
+             02 00 00 00 00 00 00 00 28 00 00 00 00 00 00 00
+             01 00 00 00 00 00 00 00 ff ff 00 00 02 00 00 00
+             76 99 ca 81",
+        );
+    }
+
+    #[test]
+    fn golden_status() {
+        assert_golden(
+            Frame::new(
+                4,
+                Message::Status(Status {
+                    state: DeviceState::Running,
+                    reason: StatusReason::Heartbeat,
+                    fault: FaultCode::None,
+                    buffered: 1,
+                    next_pattern: 8,
+                    dropped_total: 0,
+                }),
+            ),
+            "54 42 44 f1 01 85 00 00 04 00 00 00 18 00 00 00 9e 59 47 81
+             02 00 00 00 01 00 00 00 08 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00
+             ef 1f 3f 4f",
+        );
+    }
+
+    // ---- strategies ---------------------------------------------------------------------------
+
+    fn arb_configure() -> impl Strategy<Value = Configure> {
+        let clock = prop_oneof![
+            (Just(PatternClock::Internal), 1..=u32::MAX),
+            (
+                prop_oneof![
+                    Just(PatternClock::ExternalRising),
+                    Just(PatternClock::ExternalFalling),
+                    Just(PatternClock::Host)
+                ],
+                Just(0u32)
+            ),
+        ];
+        (1..=u32::MAX, 1..=MAX_BINS, any::<u64>(), clock).prop_map(
+            |(bin_width_ps, bins, offset_ps, (clock, dwell_ns))| Configure {
+                bin_width_ps,
+                bins,
+                offset_ps,
+                clock,
+                dwell_ns,
+            },
+        )
+    }
+
+    fn arb_start() -> impl Strategy<Value = Start> {
+        (any::<u64>(), any::<u64>()).prop_map(|(first_pattern, c)| Start {
+            first_pattern,
+            pattern_count: c.min(u64::MAX - first_pattern),
+        })
+    }
+
+    fn arb_pattern() -> impl Strategy<Value = PatternCommand> {
+        any::<u64>().prop_map(|pattern| PatternCommand { pattern })
+    }
+
+    fn arb_ack() -> impl Strategy<Value = Ack> {
+        (any::<u32>(), any::<u8>()).prop_map(|(command_seq, command)| Ack {
+            command_seq,
+            command,
+        })
+    }
+
+    fn arb_nack() -> impl Strategy<Value = Nack> {
+        (any::<u32>(), any::<u8>(), 1..=u8::MAX, any::<u32>()).prop_map(
+            |(command_seq, command, code, detail)| Nack {
+                command_seq,
+                command,
+                code: NackCode::from_code(code).expect("non-zero code"),
+                detail,
+            },
+        )
+    }
+
+    fn arb_identity() -> impl Strategy<Value = Identity> {
+        (
+            1..=MAX_BINS,
+            1..=u32::MAX,
+            any::<u32>(),
+            any::<(u8, u8, u16)>(),
+            "\\PC{0,16}",
+            "\\PC{0,16}",
+            "\\PC{0,16}",
+        )
+            .prop_map(
+                |(max_bins, min_bw, extra, (major, minor, patch), vendor, model, serial)| {
+                    Identity {
+                        max_bins,
+                        min_bin_width_ps: min_bw,
+                        max_bin_width_ps: min_bw.saturating_add(extra),
+                        firmware: FirmwareVersion {
+                            major,
+                            minor,
+                            patch,
+                        },
+                        vendor,
+                        model,
+                        serial,
+                    }
+                },
+            )
+    }
+
+    fn arb_histogram() -> impl Strategy<Value = Histogram> {
+        (
+            any::<u64>(),
+            1..=u32::MAX,
+            any::<u64>(),
+            any::<u32>(),
+            prop_oneof![Just(0u32), any::<u32>()],
+            any::<u32>(),
+            prop::collection::vec(any::<u32>(), 1..48),
+        )
+            .prop_map(
+                |(pattern_index, bin_width_ps, offset_ps, bits, dropped, sync_count, counts)| {
+                    let mut flags = HistogramFlags::from_bits(bits);
+                    flags.set(HistogramFlags::DROPPED, dropped > 0);
+                    Histogram {
+                        pattern_index,
+                        bin_width_ps,
+                        offset_ps,
+                        flags,
+                        dropped,
+                        sync_count,
+                        counts,
+                    }
+                },
+            )
+    }
+
+    fn arb_status() -> impl Strategy<Value = Status> {
+        (
+            0u8..4,
+            any::<u8>(),
+            1..=u8::MAX,
+            any::<u32>(),
+            any::<u64>(),
+            any::<u64>(),
+        )
+            .prop_map(
+                |(state, reason, fault, buffered, next_pattern, dropped_total)| {
+                    let state = DeviceState::from_code(state).expect("state code");
+                    Status {
+                        state,
+                        reason: StatusReason::from_code(reason),
+                        fault: if state == DeviceState::Fault {
+                            FaultCode::from_code(fault)
+                        } else {
+                            FaultCode::None
+                        },
+                        buffered,
+                        next_pattern,
+                        dropped_total,
+                    }
+                },
+            )
+    }
+
+    fn arb_message() -> impl Strategy<Value = Message> {
+        prop_oneof![
+            Just(Message::Identify),
+            arb_configure().prop_map(Message::Configure),
+            arb_start().prop_map(Message::Start),
+            Just(Message::Stop),
+            arb_pattern().prop_map(Message::Open),
+            arb_pattern().prop_map(Message::Close),
+            arb_ack().prop_map(Message::Ack),
+            arb_nack().prop_map(Message::Nack),
+            arb_identity().prop_map(Message::Identity),
+            arb_histogram().prop_map(Message::Histogram),
+            arb_status().prop_map(Message::Status),
+        ]
+    }
+
+    fn arb_frame() -> impl Strategy<Value = Frame> {
+        (any::<u32>(), arb_message()).prop_map(|(seq, message)| Frame { seq, message })
+    }
+
+    /// Encodes, cuts at random points, decodes, and demands exactly the frame back.
+    fn round_trip(frame: Frame, cuts: &[usize]) -> Result<(), TestCaseError> {
+        let bytes = enc(&frame);
+        let mut dec = TbdDecoder::new();
+        let (frames, errors) = decode_chunked(&mut dec, &bytes, cuts);
+        prop_assert!(errors.is_empty(), "{:?}", errors);
+        prop_assert_eq!(frames, vec![frame]);
+        prop_assert_eq!(dec.buffered(), 0);
+        Ok(())
+    }
+
+    fn cuts() -> impl Strategy<Value = Vec<usize>> {
+        prop::collection::vec(0usize..400, 0..8)
+    }
+
+    // ---- round trips, one per frame type --------------------------------------------------------
+
+    proptest! {
+        #[test]
+        fn round_trip_identify(seq in any::<u32>(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Identify), &c)?;
+        }
+
+        #[test]
+        fn round_trip_configure(seq in any::<u32>(), m in arb_configure(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Configure(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_start(seq in any::<u32>(), m in arb_start(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Start(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_stop(seq in any::<u32>(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Stop), &c)?;
+        }
+
+        #[test]
+        fn round_trip_open(seq in any::<u32>(), m in arb_pattern(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Open(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_close(seq in any::<u32>(), m in arb_pattern(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Close(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_ack(seq in any::<u32>(), m in arb_ack(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Ack(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_nack(seq in any::<u32>(), m in arb_nack(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Nack(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_identity(seq in any::<u32>(), m in arb_identity(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Identity(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_histogram(seq in any::<u32>(), m in arb_histogram(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Histogram(m)), &c)?;
+        }
+
+        #[test]
+        fn round_trip_status(seq in any::<u32>(), m in arb_status(), c in cuts()) {
+            round_trip(Frame::new(seq, Message::Status(m)), &c)?;
+        }
+
+        /// Many frames back to back, cut anywhere (serial reads) or every 512 bytes (USB bulk).
+        #[test]
+        fn many_frames_any_chunking(
+            frames in prop::collection::vec(arb_frame(), 1..24),
+            cuts in prop::collection::vec(0usize..4000, 0..40),
+            packet in prop_oneof![Just(512usize), 1usize..700],
+        ) {
+            let mut bytes = Vec::new();
+            for f in &frames {
+                f.encode_into(&mut bytes).expect("valid frame encodes");
+            }
+            let (got, errors) = decode_all_cuts(&bytes, &cuts);
+            prop_assert!(errors.is_empty(), "{:?}", errors);
+            prop_assert_eq!(&got, &frames);
+            let fixed: Vec<usize> = (packet..bytes.len()).step_by(packet).collect();
+            let (got, errors) = decode_all_cuts(&bytes, &fixed);
+            prop_assert!(errors.is_empty(), "{:?}", errors);
+            prop_assert_eq!(&got, &frames);
+        }
+
+        /// CRC-32 catches every single-bit error; the decoder then finds the frame after it.
+        #[test]
+        fn any_single_bit_flip_is_detected_and_resynchronised(
+            before in arb_frame(),
+            hit in arb_frame(),
+            after in arb_frame(),
+            bit in any::<prop::sample::Index>(),
+            cuts in cuts(),
+        ) {
+            let a = enc(&before);
+            let mut b = enc(&hit);
+            let c = enc(&after);
+            let bit = bit.index(b.len() * 8);
+            b[bit / 8] ^= 1 << (bit % 8);
+            let bytes = [a, b, c].concat();
+            let (got, errors) = decode_all_cuts(&bytes, &cuts);
+            prop_assert_eq!(got, vec![before, after]);
+            prop_assert!(!errors.is_empty());
+        }
+
+        /// Line noise before the first frame is skipped and reported, the frame still decodes.
+        #[test]
+        fn garbage_prefix_is_skipped(
+            garbage in prop::collection::vec(any::<u8>(), 1..300),
+            frame in arb_frame(),
+            cuts in cuts(),
+        ) {
+            let bytes = [garbage, enc(&frame)].concat();
+            let (got, errors) = decode_all_cuts(&bytes, &cuts);
+            prop_assert_eq!(got, vec![frame]);
+            prop_assert!(errors.iter().any(|e| e.kind() == "bad-magic"));
+        }
+
+        /// A frame cut short at the end of the stream is held, not reported, until it completes.
+        #[test]
+        fn truncated_frame_stays_pending(frame in arb_frame(), keep in any::<prop::sample::Index>()) {
+            let bytes = enc(&frame);
+            let keep = keep.index(bytes.len());
+            let mut dec = TbdDecoder::new();
+            dec.push(&bytes[..keep]);
+            prop_assert!(dec.next_frame().is_none());
+            prop_assert_eq!(dec.buffered(), keep);
+            dec.push(&bytes[keep..]);
+            prop_assert_eq!(dec.next_frame(), Some(Ok(frame)));
+            prop_assert!(dec.next_frame().is_none());
+        }
+
+        /// Arbitrary bytes never panic and never make the decoder hold a frame's worth of bytes
+        /// after draining, however they are chunked.
+        #[test]
+        fn arbitrary_bytes_never_panic(
+            bytes in prop::collection::vec(any::<u8>(), 0..2000),
+            cuts in prop::collection::vec(0usize..2000, 0..20),
+            small_cap in any::<bool>(),
+        ) {
+            let mut dec = if small_cap { TbdDecoder::with_max_payload(64) } else { TbdDecoder::new() };
+            let (_, _) = decode_chunked(&mut dec, &bytes, &cuts);
+            prop_assert!(dec.buffered() <= bytes.len());
+            prop_assert!(dec.buf.capacity() <= 2 * bytes.len() + 16);
+            let _ = dec.finish();
+            prop_assert_eq!(dec.buffered(), 0);
+        }
+
+        /// Headers with good CRCs but arbitrary fields (any length up to u32::MAX) and a random
+        /// tail: the length field never drives an allocation, only received bytes do.
+        #[test]
+        fn forged_headers_never_allocate_from_their_length(
+            version in any::<u8>(),
+            frame_type in any::<u8>(),
+            seq in any::<u32>(),
+            len in prop_oneof![0u32..600, any::<u32>()],
+            tail in prop::collection::vec(any::<u8>(), 0..600),
+            cuts in cuts(),
+        ) {
+            let mut bytes = MAGIC.to_vec();
+            bytes.extend_from_slice(&[version, frame_type, 0, 0]);
+            bytes.extend_from_slice(&seq.to_le_bytes());
+            bytes.extend_from_slice(&len.to_le_bytes());
+            let crc = crc32(&bytes);
+            bytes.extend_from_slice(&crc.to_le_bytes());
+            bytes.extend_from_slice(&tail);
+            let mut dec = TbdDecoder::new();
+            let (_, errors) = decode_chunked(&mut dec, &bytes, &cuts);
+            prop_assert!(dec.buf.capacity() <= 2 * bytes.len() + 16);
+            if len > MAX_PAYLOAD_LEN {
+                prop_assert_eq!(&errors[0], &TbdError::TooLarge { len, max: MAX_PAYLOAD_LEN });
+            }
+        }
+
+        /// Valid streams with random bytes overwritten: the decoder never panics, only returns
+        /// frames that re-encode, and keeps decoding frames that were not touched.
+        #[test]
+        fn mutated_streams_never_panic(
+            frames in prop::collection::vec(arb_frame(), 1..8),
+            edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 0..6),
+            cuts in cuts(),
+        ) {
+            let mut bytes = Vec::new();
+            for f in &frames {
+                f.encode_into(&mut bytes).expect("valid frame encodes");
+            }
+            for (at, v) in &edits {
+                let i = at.index(bytes.len());
+                bytes[i] = *v;
+            }
+            let (got, _) = decode_all_cuts(&bytes, &cuts);
+            for f in got {
+                prop_assert!(f.encode().is_ok());
+            }
+        }
+    }
+
+    fn decode_all_cuts(bytes: &[u8], cuts: &[usize]) -> (Vec<Frame>, Vec<TbdError>) {
+        decode_chunked(&mut TbdDecoder::new(), bytes, cuts)
+    }
+
+    // ---- corruption, resync and limits ----------------------------------------------------------
+
+    #[test]
+    fn every_bit_of_a_configure_frame_is_protected() {
+        let hit = enc(&Frame::new(2, Message::Configure(configure())));
+        let next = Frame::new(3, Message::Stop);
+        for bit in 0..hit.len() * 8 {
+            let mut bad = hit.clone();
+            bad[bit / 8] ^= 1 << (bit % 8);
+            let bytes = [bad, enc(&next)].concat();
+            let (got, errors) = decode_all(&bytes);
+            assert_eq!(got, vec![next.clone()], "bit {bit}");
+            assert!(!errors.is_empty(), "bit {bit}");
+        }
+    }
+
+    #[test]
+    fn a_bad_header_crc_is_a_crc_error_and_skips_one_byte() {
+        let mut bytes = enc(&Frame::new(1, Message::Identify));
+        bytes[8] ^= 0x01; // seq
+        let mut dec = TbdDecoder::new();
+        dec.push(&bytes);
+        let first = dec.next_frame().expect("an error").expect_err("corrupt");
+        assert_eq!(first.kind(), "crc");
+        assert!(matches!(first, TbdError::HeaderCrc { .. }));
+        assert_eq!(dec.buffered(), bytes.len() - 1);
+        assert_eq!(
+            dec.next_frame().expect("an error").expect_err("garbage"),
+            TbdError::BadMagic {
+                skipped: bytes.len() - 1
+            }
+        );
+        assert!(dec.next_frame().is_none());
+        assert_eq!(dec.stats().skipped_bytes, bytes.len() as u64);
+    }
+
+    #[test]
+    fn a_bad_frame_crc_names_the_frame() {
+        let mut bytes = enc(&Frame::new(9, Message::Histogram(histogram())));
+        let last = bytes.len() - 5;
+        bytes[last] ^= 0x80;
+        let (got, errors) = decode_all(&bytes);
+        assert!(got.is_empty());
+        assert!(matches!(
+            errors[0],
+            TbdError::FrameCrc {
+                frame_type: 0x84,
+                seq: 9,
+                ..
+            }
+        ));
+    }
+
+    #[test]
+    fn a_split_magic_is_kept_until_it_completes() {
+        let bytes = enc(&Frame::new(1, Message::Stop));
+        let mut dec = TbdDecoder::new();
+        dec.push(b"xx");
+        assert_eq!(
+            dec.next_frame(),
+            Some(Err(TbdError::BadMagic { skipped: 2 }))
+        );
+        dec.push(&bytes[..3]);
+        assert!(dec.next_frame().is_none());
+        assert_eq!(dec.buffered(), 3);
+        dec.push(&bytes[3..]);
+        assert_eq!(dec.next_frame(), Some(Ok(Frame::new(1, Message::Stop))));
+    }
+
+    #[test]
+    fn finish_reports_a_cut_frame() {
+        let bytes = enc(&Frame::new(3, Message::Histogram(histogram())));
+        let mut dec = TbdDecoder::new();
+        dec.push(&bytes[..30]);
+        assert!(dec.next_frame().is_none());
+        assert_eq!(
+            dec.finish(),
+            Err(TbdError::Truncated {
+                have: 30,
+                need: bytes.len()
+            })
+        );
+        assert_eq!(dec.buffered(), 0);
+        dec.push(&bytes[..5]);
+        assert!(dec.next_frame().is_none());
+        let e = dec.finish().expect_err("cut header");
+        assert_eq!(e, TbdError::Truncated { have: 5, need: 20 });
+        assert_eq!(e.kind(), "truncated");
+        assert_eq!(dec.finish(), Ok(()));
+    }
+
+    #[test]
+    fn an_oversized_length_is_refused_before_its_bytes_arrive() {
+        // A header announcing 1 MiB: refused from its 20 bytes alone, then the stream resyncs.
+        let mut header = MAGIC.to_vec();
+        header.extend_from_slice(&[VERSION, 0x84, 0, 0]);
+        header.extend_from_slice(&7u32.to_le_bytes());
+        header.extend_from_slice(&(1u32 << 20).to_le_bytes());
+        let crc = crc32(&header);
+        header.extend_from_slice(&crc.to_le_bytes());
+        let good = Frame::new(8, Message::Stop);
+        let bytes = [header, enc(&good)].concat();
+        let (got, errors) = decode_all(&bytes);
+        assert_eq!(got, vec![good]);
+        assert_eq!(errors[0].kind(), "too-large");
+    }
+
+    #[test]
+    fn a_lower_cap_refuses_big_histograms() {
+        let h = Frame::new(1, Message::Histogram(histogram()));
+        let mut dec = TbdDecoder::with_max_payload(40);
+        let (got, errors) = decode_chunked(&mut dec, &enc(&h), &[]);
+        assert!(got.is_empty());
+        assert_eq!(errors[0], TbdError::TooLarge { len: 56, max: 40 });
+        let mut dec = TbdDecoder::with_max_payload(56);
+        let (got, _) = decode_chunked(&mut dec, &enc(&h), &[]);
+        assert_eq!(got, vec![h]);
+    }
+
+    #[test]
+    fn the_largest_histogram_round_trips_over_usb_packets() {
+        let mut h = histogram();
+        h.counts = (0..MAX_BINS)
+            .map(|i| i.wrapping_mul(2_654_435_761))
+            .collect();
+        let frame = Frame::new(77, Message::Histogram(h.clone()));
+        let bytes = enc(&frame);
+        assert_eq!(bytes.len(), MAX_FRAME_LEN);
+        let cuts: Vec<usize> = (512..bytes.len()).step_by(512).collect();
+        let (got, errors) = decode_all_cuts(&bytes, &cuts);
+        assert!(errors.is_empty());
+        assert_eq!(got, vec![frame]);
+        h.counts.push(0);
+        let e = Frame::new(78, Message::Histogram(h))
+            .encode()
+            .expect_err("one bin too many");
+        assert_eq!(e.kind(), "invalid-field");
+    }
+
+    #[test]
+    fn a_huge_push_does_not_pin_memory() {
+        let mut dec = TbdDecoder::new();
+        dec.push(&vec![0u8; 3 * MAX_FRAME_LEN]);
+        while dec.next_frame().is_some() {}
+        assert_eq!(dec.buffered(), 0);
+        assert!(dec.buf.capacity() <= MAX_FRAME_LEN);
+    }
+
+    // ---- content rules -------------------------------------------------------------------------
+
+    #[test]
+    fn configure_rules_hold_on_both_ends() {
+        let cases = [
+            (
+                Configure {
+                    bins: 0,
+                    ..configure()
+                },
+                "bins",
+            ),
+            (
+                Configure {
+                    bins: MAX_BINS + 1,
+                    ..configure()
+                },
+                "bins",
+            ),
+            (
+                Configure {
+                    bin_width_ps: 0,
+                    ..configure()
+                },
+                "bin_width_ps",
+            ),
+            (
+                Configure {
+                    dwell_ns: 0,
+                    ..configure()
+                },
+                "dwell_ns",
+            ),
+            (
+                Configure {
+                    clock: PatternClock::ExternalRising,
+                    ..configure()
+                },
+                "dwell_ns",
+            ),
+        ];
+        for (c, field) in cases {
+            let e = Frame::new(5, Message::Configure(c))
+                .encode()
+                .expect_err("refused");
+            assert!(
+                matches!(e, TbdError::InvalidField { field: f, .. } if f == field),
+                "{e}"
+            );
+            // The same content with good CRCs is refused by the decoder, and the stream goes on.
+            let mut payload = Vec::new();
+            put_payload(&mut payload, &Message::Configure(c));
+            let bytes = [
+                raw_frame(VERSION, 0x02, 5, &payload),
+                enc(&Frame::new(6, Message::Stop)),
+            ]
+            .concat();
+            let (got, errors) = decode_all(&bytes);
+            assert_eq!(got, vec![Frame::new(6, Message::Stop)]);
+            assert_eq!(errors.len(), 1);
+            assert!(
+                matches!(errors[0], TbdError::InvalidField { field: f, seq: 5, frame_type: 0x02, .. } if f == field)
+            );
+            assert_eq!(
+                errors[0].nack_reply(),
+                Some(Nack {
+                    command_seq: 5,
+                    command: 0x02,
+                    code: NackCode::Malformed,
+                    detail: 0
+                })
+            );
+        }
+        let mut payload = Vec::new();
+        put_payload(&mut payload, &Message::Configure(configure()));
+        payload[20] = 9; // unknown clock
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x02, 1, &payload));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField { field: "clock", .. }
+        ));
+    }
+
+    #[test]
+    fn histogram_counts_must_match_the_bin_count() {
+        let mut payload = Vec::new();
+        put_payload(&mut payload, &Message::Histogram(histogram()));
+        payload[12] = 5; // bins = 5, but 4 counts follow
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x84, 1, &payload));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField {
+                field: "counts",
+                ..
+            }
+        ));
+        payload[12] = 0;
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x84, 1, &payload));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField { field: "bins", .. }
+        ));
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x84, 1, &payload[..39]));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField {
+                field: "payload_len",
+                ..
+            }
+        ));
+    }
+
+    #[test]
+    fn the_dropped_flag_and_count_agree() {
+        let mut h = histogram();
+        h.dropped = 3;
+        let e = Frame::new(1, Message::Histogram(h.clone()))
+            .encode()
+            .expect_err("no flag");
+        assert!(matches!(
+            e,
+            TbdError::InvalidField {
+                field: "dropped",
+                ..
+            }
+        ));
+        h.flags.set(HistogramFlags::DROPPED, true);
+        let f = Frame::new(1, Message::Histogram(h.clone()));
+        assert_eq!(decode_all(&enc(&f)).0, vec![f]);
+        h.dropped = 0;
+        assert!(Frame::new(1, Message::Histogram(h)).encode().is_err());
+    }
+
+    #[test]
+    fn unknown_flag_bits_are_kept() {
+        let mut h = histogram();
+        h.flags = HistogramFlags::from_bits(0x8000_0001);
+        let f = Frame::new(1, Message::Histogram(h));
+        let got = decode_all(&enc(&f)).0;
+        let Message::Histogram(back) = &got[0].message else {
+            panic!("not a histogram");
+        };
+        assert!(back.flags.contains(HistogramFlags::OVERFLOW));
+        assert_eq!(back.flags.bits(), 0x8000_0001);
+    }
+
+    #[test]
+    fn identity_strings_are_bounded_and_utf8() {
+        let id = Identity {
+            max_bins: 16,
+            min_bin_width_ps: 10,
+            max_bin_width_ps: 10,
+            firmware: FirmwareVersion::default(),
+            vendor: "x".repeat(65),
+            model: String::new(),
+            serial: String::new(),
+        };
+        let e = Frame::new(1, Message::Identity(id.clone()))
+            .encode()
+            .expect_err("too long");
+        assert!(matches!(
+            e,
+            TbdError::InvalidField {
+                field: "vendor",
+                ..
+            }
+        ));
+        let ok = Identity {
+            vendor: "é".repeat(32),
+            ..id
+        };
+        let f = Frame::new(1, Message::Identity(ok.clone()));
+        assert_eq!(decode_all(&enc(&f)).0, vec![f]);
+        let mut payload = Vec::new();
+        put_payload(&mut payload, &Message::Identity(ok));
+        payload[17] = 0xFF; // first byte of the vendor string
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x83, 1, &payload));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField {
+                field: "vendor",
+                problem: "is not UTF-8",
+                ..
+            }
+        ));
+        payload.push(0);
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x83, 1, &payload));
+        assert!(matches!(errors[0], TbdError::InvalidField { .. }));
+    }
+
+    #[test]
+    fn status_fault_code_matches_the_state() {
+        let s = Status {
+            state: DeviceState::Fault,
+            reason: StatusReason::Fault,
+            fault: FaultCode::None,
+            buffered: 0,
+            next_pattern: 0,
+            dropped_total: 0,
+        };
+        assert!(Frame::new(1, Message::Status(s)).encode().is_err());
+        let s = Status {
+            fault: FaultCode::SyncLost,
+            ..s
+        };
+        assert!(Frame::new(1, Message::Status(s)).encode().is_ok());
+        let s = Status {
+            state: DeviceState::Running,
+            ..s
+        };
+        assert!(Frame::new(1, Message::Status(s)).encode().is_err());
+    }
+
+    #[test]
+    fn other_codes_must_be_unknown_ones() {
+        let n = Nack {
+            command_seq: 1,
+            command: 2,
+            code: NackCode::Other(4),
+            detail: 0,
+        };
+        assert!(Frame::new(1, Message::Nack(n)).encode().is_err());
+        let n = Nack {
+            code: NackCode::Other(200),
+            ..n
+        };
+        let f = Frame::new(1, Message::Nack(n));
+        assert_eq!(decode_all(&enc(&f)).0, vec![f]);
+        assert_eq!(NackCode::from_code(0), None);
+        let mut payload = Vec::new();
+        put_payload(&mut payload, &Message::Nack(n));
+        payload[5] = 0;
+        let (_, errors) = decode_all(&raw_frame(VERSION, 0x82, 1, &payload));
+        assert!(matches!(
+            errors[0],
+            TbdError::InvalidField { field: "code", .. }
+        ));
+    }
+
+    #[test]
+    fn reserved_bytes_are_ignored_on_receipt() {
+        let mut bytes = Vec::new();
+        let mut payload = Vec::new();
+        put_payload(&mut payload, &Message::Configure(configure()));
+        payload[21..24].copy_from_slice(&[1, 2, 3]);
+        bytes.extend(raw_frame(VERSION, 0x02, 4, &payload));
+        let mut frame = raw_frame(VERSION, 0x04, 5, &[]);
+        frame[6] = 0xAA; // header reserved bytes: rebuild the CRCs around them
+        let hcrc = crc32(&frame[..16]);
+        frame[16..20].copy_from_slice(&hcrc.to_le_bytes());
+        let fcrc = crc32(&frame[..20]);
+        frame[20..24].copy_from_slice(&fcrc.to_le_bytes());
+        bytes.extend(frame);
+        let (got, errors) = decode_all(&bytes);
+        assert!(errors.is_empty(), "{errors:?}");
+        assert_eq!(
+            got,
+            vec![
+                Frame::new(4, Message::Configure(configure())),
+                Frame::new(5, Message::Stop)
+            ]
+        );
+    }
+
+    #[test]
+    fn unknown_types_and_versions_are_skipped_whole() {
+        let next = Frame::new(9, Message::Stop);
+        let bytes = [
+            raw_frame(VERSION, 0x07, 3, &[1, 2, 3, 4, 5]),
+            // A version-2 frame whose payload holds a whole valid v1 frame: skipping it whole
+            // must not decode the embedded one.
+            raw_frame(2, 0x84, 4, &enc(&Frame::new(100, Message::Identify))),
+            enc(&next),
+        ]
+        .concat();
+        let (got, errors) = decode_all(&bytes);
+        assert_eq!(got, vec![next]);
+        assert_eq!(
+            errors,
+            vec![
+                TbdError::UnknownFrameType {
+                    frame_type: 0x07,
+                    seq: 3
+                },
+                TbdError::UnsupportedVersion {
+                    version: 2,
+                    frame_type: 0x84,
+                    seq: 4
+                },
+            ]
+        );
+        assert_eq!(errors[0].kind(), "unknown-type");
+        assert_eq!(errors[1].kind(), "unsupported-version");
+        assert_eq!(
+            errors[0].nack_reply().map(|n| n.code),
+            Some(NackCode::UnknownCommand)
+        );
+        assert_eq!(
+            errors[1].nack_reply(),
+            Some(Nack {
+                command_seq: 4,
+                command: 0x84,
+                code: NackCode::UnsupportedVersion,
+                detail: 1
+            })
+        );
+        assert_eq!(TbdError::BadMagic { skipped: 1 }.nack_reply(), None);
+    }
+
+    #[test]
+    fn wrong_payload_lengths_are_refused() {
+        for (ft, len) in [
+            (0x01u8, 1usize),
+            (0x02, 23),
+            (0x03, 17),
+            (0x04, 4),
+            (0x05, 7),
+            (0x81, 9),
+            (0x82, 11),
+            (0x85, 25),
+        ] {
+            let (_, errors) = decode_all(&raw_frame(VERSION, ft, 1, &vec![0; len]));
+            assert!(
+                matches!(
+                    errors[0],
+                    TbdError::InvalidField {
+                        field: "payload_len",
+                        ..
+                    }
+                ),
+                "type {ft:#04x}: {:?}",
+                errors
+            );
+        }
+    }
+
+    // ---- replies, sequence numbers and continuity -----------------------------------------------
+
+    #[test]
+    fn replies_map_to_results() {
+        let ack = Message::Ack(Ack {
+            command_seq: 4,
+            command: 0x03,
+        });
+        assert_eq!(ack.reply_to(4), Some(Ok(())));
+        assert_eq!(ack.reply_to(5), None);
+        let nack = Message::Nack(Nack {
+            command_seq: 4,
+            command: 0x03,
+            code: NackCode::Busy,
+            detail: 0,
+        });
+        let e = nack.reply_to(4).expect("a reply").expect_err("refused");
+        assert_eq!(e.kind(), "nack-busy");
+        assert!(e.to_string().contains("nack-busy"));
+        assert_eq!(Message::Histogram(histogram()).reply_to(4), None);
+        for code in 1..=u8::MAX {
+            let c = NackCode::from_code(code).expect("non-zero");
+            assert_eq!(c.code(), code);
+            assert!(c.kind().starts_with("nack-"));
+        }
+    }
+
+    #[test]
+    fn the_encoder_numbers_frames() {
+        let mut e = TbdEncoder::starting_at(u32::MAX);
+        let (s0, b0) = e.encode(&Message::Identify).expect("encodes");
+        assert_eq!(s0, u32::MAX);
+        let bad = Message::Configure(Configure {
+            bins: 0,
+            ..configure()
+        });
+        assert!(e.encode(&bad).is_err());
+        let mut out = b0.clone();
+        let s1 = e.encode_into(&Message::Stop, &mut out).expect("encodes");
+        assert_eq!(s1, 0);
+        assert_eq!(e.next_seq(), 1);
+        let (got, _) = decode_all(&out);
+        assert_eq!(
+            got.iter().map(|f| f.seq).collect::<Vec<_>>(),
+            vec![u32::MAX, 0]
+        );
+        assert_eq!(frames_missed(got[0].seq, got[1].seq), 0);
+        assert_eq!(frames_missed(10, 13), 2);
+        assert_eq!(TbdEncoder::new().next_seq(), 0);
+    }
+
+    #[test]
+    fn encode_into_leaves_the_buffer_alone_on_error() {
+        let mut out = vec![1, 2, 3];
+        let bad = Frame::new(
+            1,
+            Message::Configure(Configure {
+                bins: 0,
+                ..configure()
+            }),
+        );
+        assert!(bad.encode_into(&mut out).is_err());
+        assert_eq!(out, vec![1, 2, 3]);
+        let n = Frame::new(1, Message::Stop)
+            .encode_into(&mut out)
+            .expect("encodes");
+        assert_eq!(n, 24);
+        assert_eq!(out.len(), 27);
+    }
+
+    #[test]
+    fn sequence_checks_tell_reported_from_unexplained_gaps() {
+        let mut h = histogram();
+        assert_eq!(check_sequence(7, &h), Ok(()));
+        let gap = check_sequence(5, &h).expect_err("two missing");
+        assert_eq!(gap.missing(), Some(2));
+        assert!(!gap.is_reported());
+        h.dropped = 2;
+        h.flags.set(HistogramFlags::DROPPED, true);
+        let gap = check_sequence(5, &h).expect_err("two dropped");
+        assert!(gap.is_reported());
+        let gap = check_sequence(7, &h).expect_err("drop without a gap");
+        assert_eq!(gap.missing(), Some(0));
+        assert!(!gap.is_reported());
+        h.dropped = 0;
+        let gap = check_sequence(9, &h).expect_err("went backwards");
+        assert_eq!(gap.missing(), None);
+        assert!(!gap.is_reported());
+        assert!(gap.to_string().contains("expected pattern 9"));
+        h.pattern_index = u64::MAX;
+        h.dropped = u32::MAX;
+        assert!(check_sequence(0, &h).expect_err("huge").is_reported());
+    }
+
+    #[test]
+    fn frame_types_know_their_direction() {
+        for code in 0..=u8::MAX {
+            if let Some(t) = FrameType::from_code(code) {
+                assert_eq!(t.code(), code);
+                assert_eq!(t.from_device(), code >= 0x80);
+            }
+        }
+        assert_eq!(MAX_FRAME_LEN, 262_208);
+    }
+
+    #[test]
+    fn stats_count_frames_errors_and_skips() {
+        let bytes = [b"noise".to_vec(), enc(&Frame::new(1, Message::Stop))].concat();
+        let mut dec = TbdDecoder::default();
+        decode_chunked(&mut dec, &bytes, &[2]);
+        assert_eq!(
+            dec.stats(),
+            DecoderStats {
+                frames: 1,
+                errors: 2,
+                skipped_bytes: 5
+            }
+        );
     }
 }

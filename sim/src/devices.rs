@@ -117,6 +117,92 @@ impl SimWorld {
         self.lock().parked
     }
 
+    /// The time axis the world's physics was built for.
+    pub fn bins(&self) -> BinSettings {
+        self.lock().model.bins()
+    }
+
+    /// The mirrors now show `frame`: called at each mirror reset by whichever DMD drives this
+    /// world (the simulated one, or the byte-level emulator whose mirror memory this is).
+    pub fn mirrors_show(&self, frame: &DmdFrame) {
+        let mut w = self.lock();
+        let ill = w.model.illuminate_frame(frame);
+        w.shown = Some(ill);
+        w.parked = false;
+    }
+
+    /// The mirrors are parked: no light is steered onto the scene.
+    pub fn mirrors_park(&self) {
+        let mut w = self.lock();
+        w.parked = true;
+        w.shown = None;
+    }
+
+    /// The laser emits `pulses` pulses now. Only a pulser whose outputs are enabled calls this;
+    /// the returns land in the open detector acquisition, if any.
+    pub fn laser_emit(&self, pulses: u32) {
+        let mut w = self.lock();
+        w.pulses_emitted += u64::from(pulses);
+        let seed = w.noise_seed;
+        if let (Some(ill), Some(pattern)) = (w.shown.clone(), w.acquiring.as_ref().map(|a| a.pattern)) {
+            // Noise of pattern m comes from stream m alone, so every backend that fires the same
+            // pulses at the same mirrors records the same counts.
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(pattern);
+            let (counts, saturated) = w.model.sample_histogram(&ill, pulses, &mut rng);
+            if let Some(a) = w.acquiring.as_mut() {
+                for (dst, c) in a.counts.iter_mut().zip(counts) {
+                    *dst += u64::from(c);
+                }
+                a.saturated |= saturated;
+            }
+        }
+    }
+
+    /// The detector starts integrating pattern `pattern` (any open acquisition is discarded).
+    pub fn detector_begin(&self, pattern: u64) {
+        let mut w = self.lock();
+        let n = w.model.bins().bins as usize;
+        w.acquiring = Some(Acquisition {
+            pattern,
+            counts: vec![0; n],
+            saturated: false,
+        });
+    }
+
+    /// The detector closes pattern `pattern` and returns its histogram, clipped at the
+    /// saturation limit; `None` when that pattern is not being acquired.
+    pub fn detector_end(&self, pattern: u64) -> Option<Histogram> {
+        let mut w = self.lock();
+        let cap = w.model.scene().detector.saturation_counts_per_bin;
+        match w.acquiring.take() {
+            Some(a) if a.pattern == pattern => {
+                let mut saturated = a.saturated;
+                let counts = a
+                    .counts
+                    .into_iter()
+                    .map(|c| {
+                        if c >= u64::from(cap) {
+                            saturated = true;
+                            cap
+                        } else {
+                            c as u32
+                        }
+                    })
+                    .collect();
+                Some(Histogram {
+                    pattern,
+                    counts,
+                    saturated,
+                })
+            }
+            other => {
+                w.acquiring = other;
+                None
+            }
+        }
+    }
+
     async fn pause(&self, d: Duration) {
         if self.timing == SimTiming::Realistic {
             tokio::time::sleep(d).await;
@@ -154,19 +240,13 @@ impl Dmd for SimDmd {
 
     async fn show_loaded(&mut self) -> Result<(), DmdError> {
         self.world.pause(REALISTIC_MIRROR_RESET).await;
-        let mut w = self.world.lock();
-        let frame = w.loaded.take().ok_or(DmdError::NothingLoaded)?;
-        let ill = w.model.illuminate_frame(&frame);
-        w.shown = Some(ill);
-        w.parked = false;
-        w.loaded = Some(frame);
+        let frame = self.world.lock().loaded.clone().ok_or(DmdError::NothingLoaded)?;
+        self.world.mirrors_show(&frame);
         Ok(())
     }
 
     async fn park(&mut self) -> Result<(), DmdError> {
-        let mut w = self.world.lock();
-        w.parked = true;
-        w.shown = None;
+        self.world.mirrors_park();
         Ok(())
     }
 }
@@ -238,32 +318,17 @@ impl Pulser for SimPulser {
     }
 
     async fn fire(&mut self) -> Result<(), PulserError> {
-        let burst = {
-            let mut w = self.world.lock();
+        let settings = {
+            let w = self.world.lock();
             if !w.armed {
                 return Err(PulserError::NotArmed);
             }
-            let settings = w.settings.ok_or(PulserError::NotArmed)?;
-            let pulses = settings.pulses_per_trigger;
-            w.pulses_emitted += u64::from(pulses);
-            // Light reaches the detector only while the mirrors show a frame.
-            let seed = w.noise_seed;
-            if let (Some(ill), Some(acq)) =
-                (w.shown.clone(), w.acquiring.as_ref().map(|a| a.pattern))
-            {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                rng.set_stream(acq);
-                let (counts, saturated) = w.model.sample_histogram(&ill, pulses, &mut rng);
-                if let Some(a) = w.acquiring.as_mut() {
-                    for (dst, c) in a.counts.iter_mut().zip(counts) {
-                        *dst += u64::from(c);
-                    }
-                    a.saturated |= saturated;
-                }
-            }
-            Duration::from_secs_f64(settings.period_s * f64::from(pulses))
+            w.settings.ok_or(PulserError::NotArmed)?
         };
-        self.world.pause(burst).await;
+        self.world.laser_emit(settings.pulses_per_trigger);
+        self.world
+            .pause(Duration::from_secs_f64(settings.period_s * f64::from(settings.pulses_per_trigger)))
+            .await;
         Ok(())
     }
 
@@ -321,46 +386,13 @@ impl BucketDetector for SimDetector {
     }
 
     async fn begin_pattern(&mut self, pattern: u64) -> Result<(), DetectorError> {
-        let mut w = self.world.lock();
-        let n = w.model.bins().bins as usize;
-        w.acquiring = Some(Acquisition {
-            pattern,
-            counts: vec![0; n],
-            saturated: false,
-        });
+        self.world.detector_begin(pattern);
         Ok(())
     }
 
     async fn end_pattern(&mut self, pattern: u64) -> Result<Histogram, DetectorError> {
         self.world.pause(REALISTIC_READOUT).await;
-        let mut w = self.world.lock();
-        let cap = w.model.scene().detector.saturation_counts_per_bin;
-        match w.acquiring.take() {
-            Some(a) if a.pattern == pattern => {
-                let mut saturated = a.saturated;
-                let counts = a
-                    .counts
-                    .into_iter()
-                    .map(|c| {
-                        if c >= u64::from(cap) {
-                            saturated = true;
-                            cap
-                        } else {
-                            c as u32
-                        }
-                    })
-                    .collect();
-                Ok(Histogram {
-                    pattern,
-                    counts,
-                    saturated,
-                })
-            }
-            other => {
-                w.acquiring = other;
-                Err(DetectorError::NotAcquiring { pattern })
-            }
-        }
+        self.world.detector_end(pattern).ok_or(DetectorError::NotAcquiring { pattern })
     }
 }
 
@@ -471,10 +503,10 @@ mod tests {
         }
         let mut full = DmdFrame::dark();
         full.light_set(&cells[0]);
-        let w = world.lock();
-        let a = w.model.illuminate_frame(&half).per_target[0];
-        let b = w.model.illuminate_frame(&full).per_target[0];
-        drop(w);
+        let (a, b) = {
+            let w = world.lock();
+            (w.model.illuminate_frame(&half).per_target[0], w.model.illuminate_frame(&full).per_target[0])
+        };
         assert!(a > 0.4 * b && a < 0.6 * b, "half {a} vs full {b}");
         dmd.load_frame(&half).await.expect("load");
         assert!(matches!(SimDmd { world: world.clone() }.show_loaded().await, Ok(())));
