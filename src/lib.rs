@@ -6,6 +6,7 @@
 pub mod acquire;
 pub mod error;
 pub mod imaging;
+pub mod ptu;
 pub mod render;
 pub mod run;
 

@@ -12,7 +12,9 @@ pub mod discovery;
 pub mod dmd;
 pub mod error;
 pub mod pulser;
+pub mod pulser_serial;
 pub mod rig;
+pub mod serial;
 pub mod usb;
 
 pub use describe::{DeviceInfo, DeviceRole, Setting};

@@ -50,18 +50,10 @@ pub const MAX_IDENTITY_STR_LEN: usize = 64;
 const HEADER_CRC_COVERS: usize = 16;
 
 /// CRC-32 as IEEE 802.3 / zlib define it (CRC-32/ISO-HDLC: reflected polynomial 0xEDB88320,
-/// init and xorout 0xFFFFFFFF). Bitwise and table-free; the wrapper keeps the algorithm in one
-/// place so a crate can replace it without touching the framing.
+/// init and xorout 0xFFFFFFFF), which every MCU vendor library and FPGA IP core offers; one
+/// wrapper keeps the choice in one place.
 fn crc32(data: &[u8]) -> u32 {
-    let mut crc = 0xFFFF_FFFFu32;
-    for &byte in data {
-        crc ^= u32::from(byte);
-        for _ in 0..8 {
-            let mask = (crc & 1).wrapping_neg();
-            crc = (crc >> 1) ^ (0xEDB8_8320 & mask);
-        }
-    }
-    !crc
+    crc32fast::hash(data)
 }
 
 // ---------------------------------------------------------------------------------------------

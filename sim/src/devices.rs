@@ -144,7 +144,9 @@ impl SimWorld {
         let mut w = self.lock();
         w.pulses_emitted += u64::from(pulses);
         let seed = w.noise_seed;
-        if let (Some(ill), Some(pattern)) = (w.shown.clone(), w.acquiring.as_ref().map(|a| a.pattern)) {
+        if let (Some(ill), Some(pattern)) =
+            (w.shown.clone(), w.acquiring.as_ref().map(|a| a.pattern))
+        {
             // Noise of pattern m comes from stream m alone, so every backend that fires the same
             // pulses at the same mirrors records the same counts.
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -240,7 +242,12 @@ impl Dmd for SimDmd {
 
     async fn show_loaded(&mut self) -> Result<(), DmdError> {
         self.world.pause(REALISTIC_MIRROR_RESET).await;
-        let frame = self.world.lock().loaded.clone().ok_or(DmdError::NothingLoaded)?;
+        let frame = self
+            .world
+            .lock()
+            .loaded
+            .clone()
+            .ok_or(DmdError::NothingLoaded)?;
         self.world.mirrors_show(&frame);
         Ok(())
     }
@@ -327,7 +334,9 @@ impl Pulser for SimPulser {
         };
         self.world.laser_emit(settings.pulses_per_trigger);
         self.world
-            .pause(Duration::from_secs_f64(settings.period_s * f64::from(settings.pulses_per_trigger)))
+            .pause(Duration::from_secs_f64(
+                settings.period_s * f64::from(settings.pulses_per_trigger),
+            ))
             .await;
         Ok(())
     }
@@ -392,7 +401,9 @@ impl BucketDetector for SimDetector {
 
     async fn end_pattern(&mut self, pattern: u64) -> Result<Histogram, DetectorError> {
         self.world.pause(REALISTIC_READOUT).await;
-        self.world.detector_end(pattern).ok_or(DetectorError::NotAcquiring { pattern })
+        self.world
+            .detector_end(pattern)
+            .ok_or(DetectorError::NotAcquiring { pattern })
     }
 }
 
@@ -447,11 +458,17 @@ mod tests {
         rig.dmd.load_frame(&frame).await.expect("load");
         rig.dmd.show_loaded().await.expect("show");
         rig.detector.begin_pattern(0).await.expect("begin");
-        assert!(matches!(rig.pulser.fire().await, Err(PulserError::NotArmed)));
+        assert!(matches!(
+            rig.pulser.fire().await,
+            Err(PulserError::NotArmed)
+        ));
         assert_eq!(world.pulses_emitted(), 0);
         rig.pulser.configure(&settings()).await.expect("configure");
         rig.pulser.arm().await.expect("arm");
-        assert!(rig.pulser.configure(&settings()).await.is_err(), "settings change while armed");
+        assert!(
+            rig.pulser.configure(&settings()).await.is_err(),
+            "settings change while armed"
+        );
         rig.pulser.fire().await.expect("fire");
         assert_eq!(world.pulses_emitted(), 10);
         let h = rig.detector.end_pattern(0).await.expect("histogram");
@@ -461,7 +478,10 @@ mod tests {
         assert!(!world.is_armed() && world.is_parked());
         // Make-safe is idempotent.
         assert!(rig.make_safe().await.laser_disarmed);
-        assert!(matches!(rig.pulser.fire().await, Err(PulserError::NotArmed)));
+        assert!(matches!(
+            rig.pulser.fire().await,
+            Err(PulserError::NotArmed)
+        ));
     }
 
     #[tokio::test]
@@ -488,13 +508,18 @@ mod tests {
         assert!(total[2] > 100, "{total:?}");
         // A histogram asked for the wrong pattern is refused, not made up.
         rig.detector.begin_pattern(9).await.expect("begin");
-        assert!(matches!(rig.detector.end_pattern(8).await, Err(DetectorError::NotAcquiring { pattern: 8 })));
+        assert!(matches!(
+            rig.detector.end_pattern(8).await,
+            Err(DetectorError::NotAcquiring { pattern: 8 })
+        ));
     }
 
     #[tokio::test]
     async fn a_partly_lit_cell_is_simulated_mirror_by_mirror() {
         let (world, cells) = world();
-        let mut dmd = SimDmd { world: world.clone() };
+        let mut dmd = SimDmd {
+            world: world.clone(),
+        };
         let mut half = DmdFrame::dark();
         for (i, (r, c)) in cells[0].mirrors().enumerate() {
             if i % 2 == 0 {
@@ -505,10 +530,20 @@ mod tests {
         full.light_set(&cells[0]);
         let (a, b) = {
             let w = world.lock();
-            (w.model.illuminate_frame(&half).per_target[0], w.model.illuminate_frame(&full).per_target[0])
+            (
+                w.model.illuminate_frame(&half).per_target[0],
+                w.model.illuminate_frame(&full).per_target[0],
+            )
         };
         assert!(a > 0.4 * b && a < 0.6 * b, "half {a} vs full {b}");
         dmd.load_frame(&half).await.expect("load");
-        assert!(matches!(SimDmd { world: world.clone() }.show_loaded().await, Ok(())));
+        assert!(matches!(
+            SimDmd {
+                world: world.clone()
+            }
+            .show_loaded()
+            .await,
+            Ok(())
+        ));
     }
 }

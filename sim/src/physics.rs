@@ -571,8 +571,16 @@ mod cost_tests {
         let scene = Scene::builtin("pentagram").expect("scene");
         let p = Projection::fit_field(25.0);
         let cells = vec![block(374, 502, 20), block(0, 0, 20), block(700, 1000, 20)];
-        let small = BinSettings { bin_width_s: 100e-12, bins: 1024, offset_s: 0.0 };
-        let large = BinSettings { bin_width_s: 100e-12, bins: 65536, offset_s: 0.0 };
+        let small = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let large = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 65536,
+            offset_s: 0.0,
+        };
         let a = ForwardModel::new(&scene, p, &cells, small).expect("model");
         let b = ForwardModel::new(&scene, p, &cells, large).expect("model");
         // More empty bins add no modelled bin; cells that see nothing are not in the sums.
@@ -590,7 +598,11 @@ mod cost_tests {
     fn a_return_outside_the_window_is_refused() {
         let scene = Scene::builtin("paper").expect("scene");
         let p = Projection::fit_field(40.0);
-        let short = BinSettings { bin_width_s: 100e-12, bins: 500, offset_s: 0.0 };
+        let short = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 500,
+            offset_s: 0.0,
+        };
         let err = ForwardModel::new(&scene, p, &[], short).expect_err("9 m is beyond 50 ns");
         assert_eq!(err.kind(), "outside-window");
     }

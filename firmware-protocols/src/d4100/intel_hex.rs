@@ -18,7 +18,9 @@ pub fn parse_intel_hex(text: &str) -> Result<Vec<Fx2Segment>, D4100Error> {
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let hex = line.strip_prefix(':').ok_or(err("record does not start with ':'"))?;
+        let hex = line
+            .strip_prefix(':')
+            .ok_or(err("record does not start with ':'"))?;
         let bytes = decode_hex(hex).ok_or(err("not an even number of hex digits"))?;
         let [count, addr_hi, addr_lo, kind, rest @ ..] = bytes.as_slice() else {
             return Err(err("record shorter than its header"));
@@ -42,8 +44,7 @@ pub fn parse_intel_hex(text: &str) -> Result<Vec<Fx2Segment>, D4100Error> {
                 }
                 match segments.last_mut() {
                     Some(last)
-                        if usize::from(last.address) + last.data.len()
-                            == usize::from(address) =>
+                        if usize::from(last.address) + last.data.len() == usize::from(address) =>
                     {
                         last.data.extend_from_slice(data);
                     }

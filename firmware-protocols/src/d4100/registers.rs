@@ -696,8 +696,8 @@ impl FpgaRevision {
 
     /// The DLL's `GetFPGARev` number, (reg 0x00 << 16) | reg 0x01, for comparison with TI tools.
     pub fn dll_number(self) -> u32 {
-        let code = u16::from(self.pll) << 12 | u16::from(self.dvalid_spacing) << 8
-            | u16::from(self.build);
+        let code =
+            u16::from(self.pll) << 12 | u16::from(self.dvalid_spacing) << 8 | u16::from(self.build);
         u32::from(self.version) << 16 | u32::from(code)
     }
 }
@@ -725,7 +725,9 @@ impl GpioReading {
 
     /// The register value the device returns for this state.
     pub const fn to_register(self) -> u16 {
-        ((self.inputs as u16 & 7) << 5) | ((self.outputs as u16 & 7) << 2) | self.trigger_level as u16
+        ((self.inputs as u16 & 7) << 5)
+            | ((self.outputs as u16 & 7) << 2)
+            | self.trigger_level as u16
     }
 }
 
@@ -812,11 +814,8 @@ mod tests {
             BlockCommand::Float,
         ] {
             let e = cmd.encode().expect("valid");
-            let back = BlockCommand::decode(
-                e.mode,
-                u16::from(e.address),
-                e.rst2blkz.unwrap_or(false),
-            );
+            let back =
+                BlockCommand::decode(e.mode, u16::from(e.address), e.rst2blkz.unwrap_or(false));
             assert_eq!(back, cmd);
         }
         assert_eq!(BlockCommand::ResetQuad(1).reset_mask(), 0x00F0);
@@ -842,8 +841,8 @@ mod tests {
                 "unexpected-value"
             );
         }
-        let g = GpioReading::from_register(0b101_011_0_1);
+        let g = GpioReading::from_register(0b1010_1101);
         assert_eq!((g.inputs, g.outputs, g.trigger_level), (5, 3, true));
-        assert_eq!(g.to_register(), 0b101_011_0_1);
+        assert_eq!(g.to_register(), 0b1010_1101);
     }
 }

@@ -62,7 +62,10 @@ mod tests {
             EXPECTED_FIRMWARE
         );
         assert_eq!(
-            FirmwareRevision.parse_response(&[2]).expect_err("short").kind(),
+            FirmwareRevision
+                .parse_response(&[2])
+                .expect_err("short")
+                .kind(),
             "short-reply"
         );
     }

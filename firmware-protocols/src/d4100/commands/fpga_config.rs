@@ -145,7 +145,10 @@ mod tests {
         assert_eq!(p(&[0xBA, 1]).expect_err("tag").kind(), "unexpected-value");
         assert_eq!(p(&[0xBC]).expect_err("short").kind(), "short-reply");
         for state in [FpgaConfigState::Configured, FpgaConfigState::Pending] {
-            assert_eq!(p(&FpgaConfigStatus::encode_reply(state)).expect("rt"), state);
+            assert_eq!(
+                p(&FpgaConfigStatus::encode_reply(state)).expect("rt"),
+                state
+            );
         }
     }
 

@@ -24,8 +24,12 @@ fn in_internal_ram(address: u16, len: usize) -> bool {
     let Ok(len) = u32::try_from(len) else {
         return false;
     };
-    let end = start + len;
-    INTERNAL_RAM.iter().any(|&(lo, hi)| start >= lo && end <= hi)
+    let Some(end) = start.checked_add(len) else {
+        return false;
+    };
+    INTERNAL_RAM
+        .iter()
+        .any(|&(lo, hi)| start >= lo && end <= hi)
 }
 
 /// Writes up to [`FX2_RAM_CHUNK_MAX`] bytes of FX2 internal RAM.
@@ -151,25 +155,23 @@ pub struct Fx2Segment {
 /// last transfer the board re-enumerates as 0451:AF33 within about
 /// [`FX2_RENUMERATION_WAIT_MS`].
 pub fn fx2_load_sequence(segments: &[Fx2Segment]) -> Result<Vec<Transfer>, D4100Error> {
-    let mut out = vec![Transfer::Control(
-        Fx2CpuControl { hold: true }.to_request(),
-    )];
+    let mut out = vec![Transfer::Control(Fx2CpuControl { hold: true }.to_request())];
     for seg in segments {
         if seg.data.is_empty() {
             continue;
         }
         if !in_internal_ram(seg.address, seg.data.len()) {
             return Err(D4100Error::InvalidArgument {
-                reason: "firmware segment leaves on-chip RAM; a second-stage loader would be needed",
+                reason:
+                    "firmware segment leaves on-chip RAM; a second-stage loader would be needed",
             });
         }
         for (i, chunk) in seg.data.chunks(FX2_RAM_CHUNK_MAX).enumerate() {
             // In range: the whole segment was checked to fit below 0xE200.
-            let offset = u16::try_from(i * FX2_RAM_CHUNK_MAX).map_err(|_| {
-                D4100Error::InvalidArgument {
+            let offset =
+                u16::try_from(i * FX2_RAM_CHUNK_MAX).map_err(|_| D4100Error::InvalidArgument {
                     reason: "firmware segment too long",
-                }
-            })?;
+                })?;
             let w = Fx2RamWrite::new(seg.address.wrapping_add(offset), chunk.to_vec())?;
             out.push(Transfer::Control(w.to_request()));
         }
@@ -200,14 +202,20 @@ mod tests {
     fn ram_write_limits() {
         let w = Fx2RamWrite::new(0x0100, vec![1, 2, 3]).expect("ok");
         let r = w.to_request();
-        assert_eq!((r.request, r.value, r.out_data()), (0xA0, 0x0100, &[1u8, 2, 3][..]));
+        assert_eq!(
+            (r.request, r.value, r.out_data()),
+            (0xA0, 0x0100, &[1u8, 2, 3][..])
+        );
         assert!(Fx2RamWrite::new(0x3FFF, vec![0; 2]).is_err());
         assert!(Fx2RamWrite::new(0xE1FF, vec![0; 1]).is_ok());
         assert!(Fx2RamWrite::new(0xE600, vec![0]).is_err());
         assert!(Fx2RamWrite::new(0, vec![]).is_err());
         assert!(Fx2RamWrite::new(0, vec![0; FX2_RAM_CHUNK_MAX + 1]).is_err());
         let rd = Fx2RamRead::new(0x0000, 4).expect("ok");
-        assert_eq!(rd.parse_response(&[1, 2, 3, 4]).expect("4"), vec![1, 2, 3, 4]);
+        assert_eq!(
+            rd.parse_response(&[1, 2, 3, 4]).expect("4"),
+            vec![1, 2, 3, 4]
+        );
         assert_eq!(
             rd.parse_response(&[1]).expect_err("short").kind(),
             "short-reply"

@@ -1,0 +1,731 @@
+//! The real drivers of the two serial pulse/delay generators that fire the laser: the Berkeley
+//! Nucleonics BNC 575 and the Stanford Research Systems DG645.
+//!
+//! Everything about the wire format lives in the sans-IO module
+//! [`r3dcgi_firmware_protocols::pulser`]; this file only moves its bytes and keeps time. One loop
+//! serves both instruments, line by line:
+//!
+//! 1. write the command's bytes, then read with a deadline;
+//! 2. BNC 575: read the one answer every line gets (`ok`, a value or `?n`, after an optional
+//!    echo); DG645: the unit stays silent on a setting, so ask `LERR?` and expect `0`;
+//! 3. read every setting back and compare it ([`Dialect::confirms`]), so an `ok` is never the
+//!    only evidence that a value took effect.
+//!
+//! A lost or garbled answer leaves the line in an unknown state: the driver drops what it has
+//! buffered, re-synchronises with `*IDN?` (idempotent, and its answer cannot be mistaken for any
+//! other), and resends the command only when sending it twice is harmless
+//! ([`PulserCommand::is_idempotent`]). A software trigger is never resent: a second burst is a
+//! second dose of laser light.
+//!
+//! Safety: nothing is emitted at start-up (connecting disarms and confirms), configuring is
+//! refused while armed, and [`Pulser::disarm`] is attempted whatever happened before. Dropping a
+//! driver only makes a best-effort, non-blocking attempt to write the disarm lines; callers must
+//! call [`Pulser::disarm`] themselves (the engine's make-safe does).
+
+use std::fmt;
+use std::pin::Pin;
+use std::task::{Context, Poll, Waker};
+use std::time::Duration;
+
+use async_trait::async_trait;
+use r3dcgi_firmware_protocols::pulser::{
+    self as proto, Dialect, Edge, Identity, PulserCommand, PulserErrorKind, PulserProtocolError,
+    PulserSetup, Reply, ReplyReader,
+};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::time::Instant;
+
+use crate::describe::{DeviceInfo, DeviceRole, Setting};
+use crate::pulser::{Pulser, PulserError, PulserSettings, TriggerSource};
+use crate::serial::SerialSelector;
+
+/// The port type [`SerialPulser::connect`] opens, re-exported (with the trait that names a
+/// port) so that emulators and tests can build pseudo-terminal pairs without a direct
+/// dependency on tokio-serial.
+pub use tokio_serial::{SerialPort, SerialStream};
+
+/// Baud rate of the BNC 575 unless its front panel was changed: every public driver of the
+/// unit opens it at 38400 8N1.
+pub const BNC575_BAUD: u32 = 38_400;
+
+/// Baud rate of the DG645 as it leaves the factory (9600 8N1).
+pub const DG645_BAUD: u32 = 9_600;
+
+/// Deadline for one line's answer. A DG645 `*IDN?` answer takes about 60 ms at 9600 baud, so
+/// this leaves a wide margin, while a dead instrument still lets a whole disarm fail inside the
+/// engine's two-second make-safe step.
+pub const DEFAULT_TIMEOUT: Duration = Duration::from_millis(300);
+
+/// How often an idempotent command is resent after a lost or garbled answer. Two retries ride
+/// out a burst of line noise; more would only delay the report of a real fault.
+pub const MAX_RETRIES: u32 = 2;
+
+/// Longest burst a software trigger may ask for, in seconds. `fire` waits for the burst to end,
+/// and this bound keeps that wait (and the engine's deadline derived from it) finite.
+pub const MAX_BURST_S: f64 = 3600.0;
+
+/// Bytes read from the port at once. Answers are at most a few hundred bytes.
+const READ_CHUNK: usize = 256;
+
+/// Stale-input reads tried before each command. Each is non-blocking, so this only bounds the
+/// work when a babbling port keeps the buffer full.
+const MAX_STALE_READS: usize = 16;
+
+/// The baud rate to open `dialect`'s instrument with, so callers need not remember which
+/// instrument uses which default.
+pub fn default_baud(dialect: Dialect) -> u32 {
+    match dialect {
+        Dialect::Bnc575 { .. } => BNC575_BAUD,
+        Dialect::Dg645 => DG645_BAUD,
+    }
+}
+
+/// Why one exchange failed, before it is turned into a [`PulserError`]: the retry and re-sync
+/// decisions depend on this finer split.
+#[derive(Debug)]
+enum Wire {
+    /// Nothing (or only an echo) arrived before the deadline.
+    Timeout,
+    /// Part of a line arrived, but its terminator did not: the answer was cut off.
+    Cut(usize),
+    /// End of file or an I/O error: the port is gone.
+    Closed(String),
+    /// A line arrived but was not a valid answer, or was an instrument error.
+    Reply(PulserProtocolError),
+}
+
+impl Wire {
+    /// Whether the line may hold leftovers of this exchange, so that it must be re-synchronised
+    /// before the next command can trust an answer. An instrument error is a complete, valid
+    /// answer and leaves the line in step.
+    fn desynchronised(&self) -> bool {
+        match self {
+            Wire::Timeout | Wire::Cut(_) => true,
+            Wire::Reply(PulserProtocolError::Instrument(_)) => false,
+            Wire::Reply(_) => true,
+            Wire::Closed(_) => false,
+        }
+    }
+}
+
+fn io_reason(e: &std::io::Error) -> String {
+    match e.raw_os_error() {
+        Some(5) => format!("input/output error, the port was closed or unplugged ({e})"),
+        Some(6) | Some(19) => format!("the device is gone ({e})"),
+        _ => e.to_string(),
+    }
+}
+
+/// A BNC 575 or DG645 on a serial port (or, for tests, on any byte stream).
+///
+/// The stream is generic so that the exact same code that drives the hardware runs against an
+/// in-memory duplex in unit tests and against the byte-level emulator on a pseudo-terminal.
+pub struct SerialPulser<S = SerialStream>
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send,
+{
+    stream: S,
+    dialect: Dialect,
+    reader: ReplyReader,
+    timeout: Duration,
+    label: String,
+    identity: Option<Identity>,
+    settings: Option<PulserSettings>,
+    armed: bool,
+    disconnected: Option<String>,
+    /// Bytes received since the last line terminator: tells a cut-off answer from silence.
+    unterminated: usize,
+    retries: u64,
+    resyncs: u64,
+}
+
+impl<S> fmt::Debug for SerialPulser<S>
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send,
+{
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("SerialPulser")
+            .field("dialect", &self.dialect)
+            .field("label", &self.label)
+            .field("identity", &self.identity)
+            .field("settings", &self.settings)
+            .field("armed", &self.armed)
+            .field("disconnected", &self.disconnected)
+            .finish_non_exhaustive()
+    }
+}
+
+impl SerialPulser<SerialStream> {
+    /// Opens the port (8N1, no flow control) and connects: `*IDN?` must name an instrument of
+    /// `dialect`, and the outputs are then disabled and confirmed off, so that a unit left armed
+    /// from its front panel cannot emit once the rig starts. A port that cannot be opened is
+    /// reported as [`PulserError::Disconnected`].
+    pub async fn connect(
+        selector: &SerialSelector,
+        dialect: Dialect,
+        baud: u32,
+        timeout: Duration,
+    ) -> Result<Self, PulserError> {
+        let stream = selector
+            .open(baud)
+            .map_err(|e| PulserError::Disconnected(format!("cannot open {selector}: {e}")))?;
+        Self::with_stream(stream, dialect, timeout, selector.to_string()).await
+    }
+
+    /// A BNC 575 at its usual 38400 baud, so that a call site reads as the instrument it means.
+    /// Echo is tolerated whether it is on or off.
+    pub async fn bnc575(selector: &SerialSelector, timeout: Duration) -> Result<Self, PulserError> {
+        Self::connect(
+            selector,
+            Dialect::Bnc575 { echo: false },
+            BNC575_BAUD,
+            timeout,
+        )
+        .await
+    }
+
+    /// A DG645 at its factory 9600 baud, so that a call site reads as the instrument it means.
+    pub async fn dg645(selector: &SerialSelector, timeout: Duration) -> Result<Self, PulserError> {
+        Self::connect(selector, Dialect::Dg645, DG645_BAUD, timeout).await
+    }
+}
+
+impl<S> SerialPulser<S>
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send,
+{
+    /// Connects over an already open stream (a pseudo-terminal, a TCP bridge, an in-memory
+    /// duplex), with the same identity check and start-up disarm as [`SerialPulser::connect`].
+    /// `label` names the port in messages and in [`Pulser::describe`].
+    pub async fn with_stream(
+        stream: S,
+        dialect: Dialect,
+        timeout: Duration,
+        label: impl Into<String>,
+    ) -> Result<Self, PulserError> {
+        let mut p = Self {
+            stream,
+            dialect,
+            reader: ReplyReader::new(dialect),
+            timeout: timeout.max(Duration::from_millis(1)),
+            label: label.into(),
+            identity: None,
+            settings: None,
+            armed: false,
+            disconnected: None,
+            unterminated: 0,
+            retries: 0,
+            resyncs: 0,
+        };
+        for cmd in dialect.connect_commands() {
+            if let Reply::Identity(id) = p.command(&cmd).await? {
+                if !dialect.recognises(&id) {
+                    return Err(PulserError::Device(format!(
+                        "{}: {:?} answered *IDN?, not a {}",
+                        p.label,
+                        id.to_line(),
+                        dialect.name()
+                    )));
+                }
+                p.identity = Some(id);
+            }
+        }
+        if p.identity.is_none() {
+            return Err(PulserError::Protocol(format!(
+                "{}: no identity was read at connect",
+                p.label
+            )));
+        }
+        // State unknown until the disarm below is confirmed.
+        p.armed = true;
+        p.disarm_all().await?;
+        Ok(p)
+    }
+
+    /// The dialect spoken, for callers that log or branch on the instrument type.
+    pub fn dialect(&self) -> Dialect {
+        self.dialect
+    }
+
+    /// The `*IDN?` answer read at connect, kept verbatim for the run record.
+    pub fn identity(&self) -> Option<&Identity> {
+        self.identity.as_ref()
+    }
+
+    /// How many times a command was resent after a lost or garbled answer, so that a flaky
+    /// cable shows up in the run record before it fails a run.
+    pub fn retries(&self) -> u64 {
+        self.retries
+    }
+
+    /// How many times the line was re-synchronised, for the same reason as [`Self::retries`].
+    pub fn resyncs(&self) -> u64 {
+        self.resyncs
+    }
+
+    fn backend(&self) -> &'static str {
+        match self.dialect {
+            Dialect::Bnc575 { .. } => "bnc575",
+            Dialect::Dg645 => "dg645",
+        }
+    }
+
+    fn closed(&self) -> Result<(), PulserError> {
+        match &self.disconnected {
+            Some(why) => Err(PulserError::Disconnected(format!("{}: {why}", self.label))),
+            None => Ok(()),
+        }
+    }
+
+    // ---- error mapping -------------------------------------------------------------------
+
+    fn error(&self, cmd: &PulserCommand, wire: Wire) -> PulserError {
+        match wire {
+            Wire::Timeout => PulserError::Timeout {
+                operation: cmd.name().to_owned(),
+            },
+            Wire::Cut(n) => PulserError::Protocol(format!(
+                "{}: answer to {} cut off: {n} bytes without a line end within {:.3} s",
+                self.label,
+                cmd.name(),
+                self.timeout.as_secs_f64()
+            )),
+            Wire::Closed(why) => PulserError::Disconnected(format!("{}: {why}", self.label)),
+            Wire::Reply(e) => self.protocol_error(cmd, &e),
+        }
+    }
+
+    fn protocol_error(&self, cmd: &PulserCommand, e: &PulserProtocolError) -> PulserError {
+        match e.kind() {
+            PulserErrorKind::InvalidSetting | PulserErrorKind::Unsupported => {
+                PulserError::InvalidSetting {
+                    setting: setting_name(cmd).to_owned(),
+                    message: format!("{}: {}: {e}", self.label, cmd.name()),
+                }
+            }
+            PulserErrorKind::Protocol => {
+                PulserError::Protocol(format!("{}: {}: {e}", self.label, cmd.name()))
+            }
+            PulserErrorKind::Device => {
+                PulserError::Device(format!("{}: {}: {e}", self.label, cmd.name()))
+            }
+            PulserErrorKind::State => PulserError::Device(format!(
+                "{}: {} refused in the instrument's present state: {e}",
+                self.label,
+                cmd.name()
+            )),
+        }
+    }
+
+    // ---- byte moving ---------------------------------------------------------------------
+
+    /// Drops whatever arrived while no answer was awaited (a late reply to an abandoned
+    /// command, power-up noise), so that it cannot be paired with the next command. Reads are
+    /// non-blocking. End of file here already shows that the port is gone.
+    async fn discard_stale(&mut self) -> Result<(), Wire> {
+        let mut buf = [0u8; READ_CHUNK];
+        for _ in 0..MAX_STALE_READS {
+            // A zero timeout still polls the read once, so buffered bytes are taken.
+            match tokio::time::timeout(Duration::ZERO, self.stream.read(&mut buf)).await {
+                Err(_) => break,
+                Ok(Ok(0)) => return Err(Wire::Closed("end of file: the port was closed".into())),
+                Ok(Ok(_)) => continue,
+                Ok(Err(e)) => return Err(Wire::Closed(io_reason(&e))),
+            }
+        }
+        self.reader.abandon();
+        self.unterminated = 0;
+        Ok(())
+    }
+
+    async fn write(&mut self, bytes: &[u8], deadline: Instant) -> Result<(), Wire> {
+        let stream = &mut self.stream;
+        let io = async move {
+            stream.write_all(bytes).await?;
+            stream.flush().await
+        };
+        match tokio::time::timeout_at(deadline, io).await {
+            Err(_) => Err(Wire::Timeout),
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(Wire::Closed(io_reason(&e))),
+        }
+    }
+
+    fn push(&mut self, bytes: &[u8]) {
+        match bytes.iter().rposition(|&b| b == b'\n' || b == b'\r') {
+            Some(i) => self.unterminated = bytes.len() - i - 1,
+            None => self.unterminated = self.unterminated.saturating_add(bytes.len()),
+        }
+        self.reader.push(bytes);
+    }
+
+    /// Reads until the reader has the pending command's answer or the deadline passes.
+    async fn read_reply(&mut self, deadline: Instant) -> Result<Reply, Wire> {
+        let mut buf = [0u8; READ_CHUNK];
+        loop {
+            if let Some(r) = self.reader.poll() {
+                return r.map_err(Wire::Reply);
+            }
+            match tokio::time::timeout_at(deadline, self.stream.read(&mut buf)).await {
+                Err(_) => {
+                    return Err(match self.unterminated {
+                        0 => Wire::Timeout,
+                        n => Wire::Cut(n),
+                    })
+                }
+                Ok(Ok(0)) => return Err(Wire::Closed("end of file: the port was closed".into())),
+                Ok(Ok(n)) => self.push(&buf[..n]),
+                Ok(Err(e)) => return Err(Wire::Closed(io_reason(&e))),
+            }
+        }
+    }
+
+    /// Starts `cmd` in the reader and writes it.
+    async fn send(&mut self, cmd: &PulserCommand) -> Result<Instant, Wire> {
+        let bytes = self.reader.begin(cmd).map_err(Wire::Reply)?;
+        let deadline = Instant::now() + self.timeout;
+        self.write(&bytes, deadline).await?;
+        Ok(deadline)
+    }
+
+    /// One command and its acknowledgement, once: the answer on the BNC 575 (and to any
+    /// query), `LERR?` after a silent DG645 line.
+    async fn exchange(&mut self, cmd: &PulserCommand) -> Result<Reply, Wire> {
+        self.discard_stale().await?;
+        let deadline = self.send(cmd).await?;
+        if self.dialect.expects_reply(cmd) {
+            return self.read_reply(deadline).await;
+        }
+        match self.dialect.confirm_command(cmd) {
+            Some(confirm) => {
+                let deadline = self.send(&confirm).await?;
+                self.read_reply(deadline).await
+            }
+            None => Ok(Reply::Ok),
+        }
+    }
+
+    /// Brings the line back in step after a lost or garbled answer: drops everything
+    /// buffered, asks `*IDN?`, and skips lines until its answer arrives. The identity line
+    /// cannot be mistaken for a late `ok`, value or error code, which an ordinary query could.
+    async fn resync(&mut self) -> Result<(), Wire> {
+        self.resyncs += 1;
+        self.discard_stale().await?;
+        let deadline = self.send(&PulserCommand::Identify).await?;
+        loop {
+            match self.read_reply(deadline).await {
+                Ok(Reply::Identity(_)) => return Ok(()),
+                Err(w @ (Wire::Timeout | Wire::Cut(_) | Wire::Closed(_))) => {
+                    self.reader.abandon();
+                    self.unterminated = 0;
+                    return Err(w);
+                }
+                // A stale line: wait on for the identity without sending again.
+                Ok(_) | Err(Wire::Reply(_)) => {
+                    if self.reader.pending().is_none() {
+                        self.reader
+                            .begin(&PulserCommand::Identify)
+                            .map_err(Wire::Reply)?;
+                    }
+                }
+            }
+        }
+    }
+
+    /// One command with the retry policy: after a lost or garbled answer the line is
+    /// re-synchronised, and an idempotent command is sent again (at most [`MAX_RETRIES`]
+    /// times). Anything else is reported as it happened.
+    async fn command(&mut self, cmd: &PulserCommand) -> Result<Reply, PulserError> {
+        let mut attempt = 0;
+        loop {
+            let wire = match self.exchange(cmd).await {
+                Ok(reply) => return Ok(reply),
+                Err(w) => w,
+            };
+            if let Wire::Closed(why) = &wire {
+                self.disconnected = Some(why.clone());
+                return Err(self.error(cmd, wire));
+            }
+            if wire.desynchronised() {
+                match self.resync().await {
+                    Err(Wire::Closed(why)) => {
+                        self.disconnected = Some(why.clone());
+                        return Err(self.error(cmd, Wire::Closed(why)));
+                    }
+                    Ok(()) if cmd.is_idempotent() && attempt < MAX_RETRIES => {
+                        attempt += 1;
+                        self.retries += 1;
+                        continue;
+                    }
+                    _ => {}
+                }
+            }
+            return Err(self.error(cmd, wire));
+        }
+    }
+
+    /// A setting, then its read-back compared with what was asked.
+    async fn apply(&mut self, set: &PulserCommand) -> Result<(), PulserError> {
+        self.command(set).await?;
+        if let Some(query) = set.readback() {
+            let reply = self.command(&query).await?;
+            if !self.dialect.confirms(set, &reply) {
+                return Err(PulserError::InvalidSetting {
+                    setting: setting_name(set).to_owned(),
+                    message: format!(
+                        "{}: {} was acknowledged, but the instrument reads back {}",
+                        self.label,
+                        describe_command(set),
+                        describe_reply(&reply)
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Every disarm line, each attempted even when an earlier one failed; the first error is
+    /// reported. Only a fully confirmed disarm clears the armed flag.
+    async fn disarm_all(&mut self) -> Result<(), PulserError> {
+        let mut first = None;
+        for cmd in self.dialect.disarm_commands() {
+            if let Err(e) = self.apply(&cmd).await {
+                first.get_or_insert(e);
+            }
+        }
+        match first {
+            None => {
+                self.armed = false;
+                Ok(())
+            }
+            Some(e) => Err(e),
+        }
+    }
+
+    fn setup_for(&self, s: &PulserSettings) -> Result<PulserSetup, PulserError> {
+        s.validate()?;
+        let trigger = match s.trigger {
+            TriggerSource::Software => proto::TriggerSource::Software,
+            TriggerSource::Internal => proto::TriggerSource::Internal,
+            TriggerSource::External => proto::TriggerSource::External,
+        };
+        if trigger != proto::TriggerSource::Internal {
+            let burst = burst_seconds(s);
+            if !(burst.is_finite() && burst <= MAX_BURST_S) {
+                return Err(PulserError::InvalidSetting {
+                    setting: "pulses_per_trigger".into(),
+                    message: format!(
+                        "a burst of {} pulses every {} s lasts {burst} s, more than the {MAX_BURST_S} s \
+                         this driver waits for",
+                        s.pulses_per_trigger, s.period_s
+                    ),
+                });
+            }
+        }
+        Ok(PulserSetup {
+            period_s: s.period_s,
+            width_s: s.width_s,
+            delay_s: s.delay_s,
+            pulses_per_trigger: s.pulses_per_trigger,
+            trigger,
+            external_edge: Edge::Rising,
+            trigger_level_v: None,
+        })
+    }
+
+    /// Best-effort, non-blocking write of the disarm lines, for `Drop`.
+    fn try_disarm_now(&mut self) {
+        let mut bytes = Vec::new();
+        for cmd in self.dialect.disarm_commands() {
+            if let Ok(b) = self.dialect.encode(&cmd) {
+                bytes.extend_from_slice(&b);
+            }
+        }
+        let mut cx = Context::from_waker(Waker::noop());
+        if let Poll::Ready(Ok(_)) = Pin::new(&mut self.stream).poll_write(&mut cx, &bytes) {
+            let _ = Pin::new(&mut self.stream).poll_flush(&mut cx);
+        }
+    }
+}
+
+impl<S> Drop for SerialPulser<S>
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send,
+{
+    fn drop(&mut self) {
+        if self.armed && self.disconnected.is_none() {
+            self.try_disarm_now();
+        }
+    }
+}
+
+#[async_trait]
+impl<S> Pulser for SerialPulser<S>
+where
+    S: AsyncRead + AsyncWrite + Unpin + Send,
+{
+    fn describe(&self) -> DeviceInfo {
+        let model = match self.dialect {
+            Dialect::Bnc575 { .. } => "Berkeley Nucleonics BNC 575 pulse/delay generator",
+            Dialect::Dg645 => "Stanford Research Systems DG645 digital delay generator",
+        };
+        let model = match &self.identity {
+            Some(id) => format!("{model} ({} {})", id.manufacturer, id.model),
+            None => model.to_owned(),
+        };
+        let mut settings = vec![
+            Setting::plain("port", self.label.clone()),
+            Setting::plain("armed", self.armed),
+            Setting::with_unit("reply_timeout", self.timeout.as_secs_f64(), "s"),
+            Setting::plain("retries", self.retries),
+            Setting::plain("resyncs", self.resyncs),
+        ];
+        if let Dialect::Bnc575 { echo } = self.dialect {
+            settings.push(Setting::plain("echo_expected", echo));
+        }
+        if let Some(why) = &self.disconnected {
+            settings.push(Setting::plain("disconnected", why.clone()));
+        }
+        if let Some(s) = &self.settings {
+            settings.push(Setting::with_unit("period", s.period_s, "s"));
+            settings.push(Setting::plain("pulses_per_trigger", s.pulses_per_trigger));
+            settings.push(Setting::plain(
+                "trigger",
+                format!("{:?}", s.trigger).to_lowercase(),
+            ));
+            settings.push(Setting::with_unit("width", s.width_s, "s"));
+            settings.push(Setting::with_unit("delay", s.delay_s, "s"));
+        }
+        DeviceInfo {
+            role: DeviceRole::Pulser,
+            backend: self.backend().to_owned(),
+            model,
+            identity: self
+                .identity
+                .as_ref()
+                .map_or_else(|| "unknown".to_owned(), Identity::to_line),
+            settings,
+        }
+    }
+
+    async fn configure(&mut self, settings: &PulserSettings) -> Result<(), PulserError> {
+        self.closed()?;
+        if self.armed {
+            return Err(PulserError::InvalidSetting {
+                setting: "armed".into(),
+                message: "disarm before changing settings".into(),
+            });
+        }
+        let setup = self.setup_for(settings)?;
+        let commands = self
+            .dialect
+            .configure_commands(&setup)
+            .map_err(|e| self.protocol_error(&PulserCommand::SetPeriod(setup.period_s), &e))?;
+        // A half-applied configuration must not be armed.
+        self.settings = None;
+        for cmd in &commands {
+            self.apply(cmd).await?;
+        }
+        self.settings = Some(*settings);
+        Ok(())
+    }
+
+    async fn arm(&mut self) -> Result<(), PulserError> {
+        self.closed()?;
+        if self.settings.is_none() {
+            return Err(PulserError::InvalidSetting {
+                setting: "period_s".into(),
+                message: "configure the pulser before arming it".into(),
+            });
+        }
+        // From the first line on, the outputs may be live.
+        self.armed = true;
+        for cmd in self.dialect.arm_commands() {
+            if let Err(e) = self.apply(&cmd).await {
+                // Leave the unit dark if we can; the armed flag stays set if we cannot.
+                let _ = self.disarm_all().await;
+                return Err(e);
+            }
+        }
+        Ok(())
+    }
+
+    async fn disarm(&mut self) -> Result<(), PulserError> {
+        self.disarm_all().await
+    }
+
+    async fn fire(&mut self) -> Result<(), PulserError> {
+        self.closed()?;
+        if !self.armed {
+            return Err(PulserError::NotArmed);
+        }
+        let settings = self.settings.ok_or(PulserError::NotArmed)?;
+        if settings.trigger != TriggerSource::Software {
+            return Err(PulserError::InvalidSetting {
+                setting: "trigger".into(),
+                message: format!(
+                    "fire sends a software trigger, but the pulser is set to the {} trigger",
+                    format!("{:?}", settings.trigger).to_lowercase()
+                ),
+            });
+        }
+        self.command(&PulserCommand::Fire).await?;
+        let burst = Duration::try_from_secs_f64(burst_seconds(&settings).clamp(0.0, MAX_BURST_S))
+            .unwrap_or(Duration::ZERO);
+        tokio::time::sleep(burst).await;
+        Ok(())
+    }
+
+    fn is_armed(&self) -> bool {
+        self.armed
+    }
+}
+
+fn burst_seconds(s: &PulserSettings) -> f64 {
+    s.period_s * f64::from(s.pulses_per_trigger)
+}
+
+/// The [`PulserSettings`] field a command sets, so that an `InvalidSetting` names what the user
+/// can change rather than a wire mnemonic.
+fn setting_name(cmd: &PulserCommand) -> &'static str {
+    use PulserCommand::*;
+    match cmd {
+        SetPeriod(_) | SetTriggerInterval(_) | QueryPeriod | QueryTriggerInterval => "period_s",
+        SetWidth(_) | QueryWidth => "width_s",
+        SetDelay(_) | QueryDelay => "delay_s",
+        SetPulsesPerTrigger(_) | SetBurstMode(_) | QueryPulsesPerTrigger | QueryBurstMode => {
+            "pulses_per_trigger"
+        }
+        SetTriggerSource(_) | SetTriggerLevel(_) | SetTriggerEdge(_) | QueryTriggerSource
+        | QueryTriggerLevel | QueryTriggerEdge => "trigger",
+        SetOutputEnabled(_) | SetArmed(_) | QueryOutputEnabled | QueryArmed => "armed",
+        other => other.name(),
+    }
+}
+
+fn describe_command(cmd: &PulserCommand) -> String {
+    match cmd.set_value() {
+        Some(v) => format!("{} {}", cmd.name(), describe_value(&v)),
+        None => cmd.name().to_owned(),
+    }
+}
+
+fn describe_value(v: &proto::Value) -> String {
+    use proto::Value;
+    match v {
+        Value::Seconds(t) => format!("{t:e} s"),
+        Value::Volts(x) => format!("{x} V"),
+        Value::Count(n) => n.to_string(),
+        Value::Flag(b) => if *b { "on" } else { "off" }.to_owned(),
+        Value::Trigger(t) => format!("{t:?}").to_lowercase(),
+        Value::Edge(e) => format!("{e:?}").to_lowercase(),
+    }
+}
+
+fn describe_reply(r: &Reply) -> String {
+    match r {
+        Reply::Ok => "ok".to_owned(),
+        Reply::Value(v) => describe_value(v),
+        Reply::Identity(id) => id.to_line(),
+    }
+}

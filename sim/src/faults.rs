@@ -1,0 +1,203 @@
+//! Fault injection for the emulators: what goes wrong, and at which pattern.
+//!
+//! Each emulator counts its own per-pattern operations (the D4100 its frame uploads, the pulser
+//! its triggers, the detector its histograms) and asks the plan whether a fault is due. A fault
+//! fires once, except an unplug, which lasts: a device that is gone stays gone.
+
+use std::str::FromStr;
+use std::sync::{Arc, Mutex};
+
+/// A fault an emulator can produce.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Fault {
+    /// The D4100 disappears from the bus (every later transfer fails with "no device").
+    UsbDisconnect,
+    /// One USB transfer never completes.
+    UsbTimeout,
+    /// One USB transfer is answered with a stall.
+    UsbStall,
+    /// The pulser does not answer one command.
+    SerialTimeout,
+    /// The pulser answers one command with garbage.
+    SerialGarbled,
+    /// The pulser answers one command with half a line.
+    SerialPartial,
+    /// The pulser reports an instrument error (`?n` on the BNC 575, an `LERR?` code on the DG645).
+    PulserError,
+    /// The serial adapter of the pulser disappears.
+    SerialDisconnect,
+    /// One detector frame arrives with a bad CRC.
+    TbdCrc,
+    /// One detector frame is lost.
+    TbdDrop,
+    /// The detector saturates on one pattern.
+    TbdSaturate,
+    /// The detector does not send one frame.
+    TbdTimeout,
+}
+
+impl Fault {
+    /// Every fault with its command-line name.
+    pub const ALL: [(Fault, &'static str); 12] = [
+        (Fault::UsbDisconnect, "usb-disconnect"),
+        (Fault::UsbTimeout, "usb-timeout"),
+        (Fault::UsbStall, "usb-stall"),
+        (Fault::SerialTimeout, "serial-timeout"),
+        (Fault::SerialGarbled, "serial-garbled"),
+        (Fault::SerialPartial, "serial-partial"),
+        (Fault::PulserError, "pulser-error"),
+        (Fault::SerialDisconnect, "serial-disconnect"),
+        (Fault::TbdCrc, "tbd-crc"),
+        (Fault::TbdDrop, "tbd-drop"),
+        (Fault::TbdSaturate, "tbd-saturate"),
+        (Fault::TbdTimeout, "tbd-timeout"),
+    ];
+
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(f, _)| *f == self)
+            .map_or("unknown", |(_, n)| n)
+    }
+
+    /// Whether the fault lasts once it has happened.
+    pub fn is_permanent(self) -> bool {
+        matches!(self, Fault::UsbDisconnect | Fault::SerialDisconnect)
+    }
+}
+
+/// One fault at one pattern, as given on the command line: `usb-disconnect@50`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Injection {
+    /// The fault.
+    pub fault: Fault,
+    /// The 0-based pattern at which it happens.
+    pub at_pattern: u64,
+}
+
+impl FromStr for Injection {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, at) = s
+            .split_once('@')
+            .ok_or_else(|| format!("`{s}`: expected FAULT@PATTERN, e.g. usb-disconnect@50"))?;
+        let fault = Fault::ALL
+            .iter()
+            .find(|(_, n)| *n == name)
+            .map(|(f, _)| *f)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Fault::ALL.iter().map(|(_, n)| *n).collect();
+                format!("unknown fault `{name}`; one of {}", names.join(", "))
+            })?;
+        let at_pattern = at
+            .parse()
+            .map_err(|_| format!("`{s}`: pattern `{at}` is not a whole number"))?;
+        Ok(Injection { fault, at_pattern })
+    }
+}
+
+impl std::fmt::Display for Injection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}@{}", self.fault.name(), self.at_pattern)
+    }
+}
+
+/// The faults planned for one run, shared by the emulators.
+#[derive(Debug, Clone, Default)]
+pub struct FaultPlan {
+    inner: Arc<Mutex<Vec<(Injection, bool)>>>,
+}
+
+impl FaultPlan {
+    /// A plan with these injections.
+    pub fn new(injections: &[Injection]) -> Self {
+        Self {
+            inner: Arc::new(Mutex::new(injections.iter().map(|&i| (i, false)).collect())),
+        }
+    }
+
+    /// A plan with no fault.
+    pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// Whether one of `faults` is due at `pattern`: a one-shot fault is due at its pattern only
+    /// and is then used up; a permanent one is due from its pattern on.
+    pub fn due(&self, faults: &[Fault], pattern: u64) -> Option<Fault> {
+        let mut list = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        for (inj, fired) in list.iter_mut() {
+            if !faults.contains(&inj.fault) {
+                continue;
+            }
+            if inj.fault.is_permanent() && pattern >= inj.at_pattern {
+                *fired = true;
+                return Some(inj.fault);
+            }
+            if !*fired && pattern == inj.at_pattern {
+                *fired = true;
+                return Some(inj.fault);
+            }
+        }
+        None
+    }
+
+    /// Whether a permanent fault among `faults` has already happened (a gone device stays gone,
+    /// whatever pattern is asked about).
+    pub fn gone(&self, faults: &[Fault]) -> bool {
+        let list = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        list.iter()
+            .any(|(inj, fired)| *fired && inj.fault.is_permanent() && faults.contains(&inj.fault))
+    }
+
+    /// The injections of the plan.
+    pub fn injections(&self) -> Vec<Injection> {
+        self.inner
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .map(|(i, _)| *i)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn injections_parse_and_fire_once() {
+        let i: Injection = "tbd-crc@20".parse().expect("valid");
+        assert_eq!(
+            i,
+            Injection {
+                fault: Fault::TbdCrc,
+                at_pattern: 20
+            }
+        );
+        assert_eq!(i.to_string(), "tbd-crc@20");
+        assert!("tbd-crc".parse::<Injection>().is_err());
+        assert!("bogus@1"
+            .parse::<Injection>()
+            .expect_err("unknown")
+            .contains("usb-disconnect"));
+        assert!("tbd-crc@x".parse::<Injection>().is_err());
+        let plan = FaultPlan::new(&[i, "usb-disconnect@5".parse().expect("valid")]);
+        assert_eq!(plan.due(&[Fault::TbdCrc], 19), None);
+        assert_eq!(plan.due(&[Fault::TbdCrc], 20), Some(Fault::TbdCrc));
+        assert_eq!(plan.due(&[Fault::TbdCrc], 20), None, "one-shot");
+        assert_eq!(plan.due(&[Fault::UsbDisconnect], 4), None);
+        assert!(!plan.gone(&[Fault::UsbDisconnect]));
+        assert_eq!(
+            plan.due(&[Fault::UsbDisconnect], 5),
+            Some(Fault::UsbDisconnect)
+        );
+        assert_eq!(
+            plan.due(&[Fault::UsbDisconnect], 9),
+            Some(Fault::UsbDisconnect),
+            "permanent"
+        );
+        assert!(plan.gone(&[Fault::UsbDisconnect]));
+    }
+}
