@@ -130,6 +130,12 @@ impl From<MethodArg> for Method {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Sim,
+    Emulated,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum TimingArg {
     Fast,
     Realistic,
@@ -255,6 +261,13 @@ struct SimulateArgs {
     /// Simulated device timing.
     #[arg(long, value_enum, default_value = "fast")]
     sim_timing: TimingArg,
+    /// Device backend: `sim` (physics only) or `emulated` (real drivers against byte-level
+    /// emulators of the D4100, the BNC 575 and the TBD).
+    #[arg(long, value_enum, default_value = "sim")]
+    backend: BackendArg,
+    /// Inject a fault into the emulated backend, e.g. `usb-disconnect@50` (repeatable).
+    #[arg(long = "inject", value_name = "FAULT@PATTERN")]
+    inject: Vec<String>,
     /// Run folder to write.
     #[arg(long)]
     out: PathBuf,
@@ -460,7 +473,19 @@ fn simulate(args: SimulateArgs) -> ExitCode {
         Ok(s) => s,
         Err(e) => return usage_error(e),
     };
+    let mut faults = Vec::new();
+    for spec in &args.inject {
+        match spec.parse::<r3dcgi_sim::faults::Injection>() {
+            Ok(f) => faults.push(f),
+            Err(e) => return usage_error(format!("invalid `--inject`: {e}")),
+        }
+    }
     let req = SimulateRequest {
+        backend: match args.backend {
+            BackendArg::Sim => run::Backend::Sim,
+            BackendArg::Emulated => run::Backend::Emulated,
+        },
+        faults,
         scene: args.scene.clone(),
         layout,
         sampling_ratio: args.sampling_ratio,

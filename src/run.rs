@@ -15,6 +15,7 @@ use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
 use crate::render;
 use ndarray::Array2;
 use r3dcgi_drivers::{BinSettings, MirrorSet, PulserSettings, SafetyReport, TriggerSource};
+use r3dcgi_sim::faults::{FaultPlan, Injection};
 use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -93,6 +94,9 @@ pub struct RunSpec {
     /// Self-description of every device at the start of the run.
     #[serde(default)]
     pub devices: serde_json::Value,
+    /// Faults injected into the emulators (`FAULT@PATTERN`).
+    #[serde(default)]
+    pub injected_faults: Vec<String>,
 }
 
 fn external_backend() -> String {
@@ -138,8 +142,34 @@ pub struct SimulateRequest {
     pub image_size: usize,
     /// Timing of the simulated devices.
     pub timing: SimTiming,
+    /// Which device backend the simulated scene is measured through.
+    pub backend: Backend,
+    /// Faults to inject (emulated backend only).
+    pub faults: Vec<Injection>,
     /// Output folder.
     pub out: PathBuf,
+}
+
+/// How the simulated scene is measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The simulated devices call the physics directly.
+    #[default]
+    Sim,
+    /// The real drivers talk, byte for byte, to emulators of the D4100 (USB), the BNC 575
+    /// (serial, on a pseudo-terminal) and the TBD detector (serial, on a pseudo-terminal).
+    Emulated,
+}
+
+impl Backend {
+    /// The name used in specs and summaries.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Backend::Sim => "sim",
+            Backend::Emulated => "emulated",
+        }
+    }
 }
 
 /// Per-slice lines of `summary.json`.
@@ -270,7 +300,22 @@ pub async fn simulate(
     let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
     let model = ForwardModel::new(&scene, layout.projection(), &hints, req.bins)?;
     let world = SimWorld::new(model, noise_seed(req.seed), req.timing);
-    let mut rig = world.rig();
+    if req.backend == Backend::Sim && !req.faults.is_empty() {
+        return Err(Error::invalid("inject", "faults are injected into the emulators: use --backend emulated"));
+    }
+    // The emulators live as long as this value; dropping it at the end shuts them down.
+    let mut emulated = None;
+    let mut rig = match req.backend {
+        Backend::Sim => world.rig(),
+        Backend::Emulated => {
+            let mut e = r3dcgi_sim::emulated::EmulatedRig::start(&world, FaultPlan::new(&req.faults))
+                .await
+                .map_err(|e| Error::invalid("backend", format!("cannot start the emulated rig: {e}")))?;
+            let rig = e.take_rig();
+            emulated = Some(e);
+            rig
+        }
+    };
     let pulser = PulserSettings {
         pulses_per_trigger: req.pulses_per_pattern,
         ..default_pulser()
@@ -278,7 +323,7 @@ pub async fn simulate(
     let devices = serde_json::to_value(rig.describe()).unwrap_or(serde_json::Value::Null);
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
-        backend: "sim".into(),
+        backend: req.backend.as_str().into(),
         scene_name: scene.name.clone(),
         scene: Some(scene.to_json()),
         layout: layout.resolved_spec(),
@@ -294,6 +339,7 @@ pub async fn simulate(
         image_size: req.image_size,
         timing: req.timing,
         devices,
+        injected_faults: req.faults.iter().map(ToString::to_string).collect(),
     };
     std::fs::create_dir_all(&req.out).map_err(|e| Error::io(&req.out, e))?;
     write_json(&req.out.join("spec.json"), &spec)?;
@@ -307,6 +353,8 @@ pub async fn simulate(
     let t_acq = Instant::now();
     let outcome = acquire(&mut rig, &layout, &plan, stop, |i, _| progress(i + 1, m)).await;
     let simulate_s = t_acq.elapsed().as_secs_f64();
+    drop(rig);
+    drop(emulated);
     let histograms = HistogramSet {
         bins: req.bins.bins as usize,
         counts: outcome

@@ -116,6 +116,8 @@ fn simulated_log_polar(rotation_deg: f64, scale: f64, seed: u64) -> Array2<f64> 
         },
         image_size: 64,
         timing: SimTiming::Fast,
+        backend: r3dcgi::run::Backend::Sim,
+        faults: Vec::new(),
         out: out.clone(),
     };
     // A private runtime per run, so the shared reference can be built from inside any test.

@@ -729,3 +729,797 @@ fn describe_reply(r: &Reply) -> String {
         Reply::Identity(id) => id.to_line(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+    use tokio::io::DuplexStream;
+
+    const BNC: Dialect = Dialect::Bnc575 { echo: false };
+    const DG: Dialect = Dialect::Dg645;
+    const T: Duration = Duration::from_millis(100);
+    const BNC_ID: &str = "BNC,575-4,31415,2.4.1\r\n";
+    const DG_ID: &str = "Stanford Research Systems,DG645,s/n001776,ver1.14.10E\r\n";
+
+    /// What the scripted instrument does with one received line.
+    enum Answer {
+        /// Write these bytes (nothing for an empty vector).
+        Bytes(Vec<u8>),
+        /// Hang up.
+        Close,
+    }
+
+    struct Step {
+        expect: Vec<u8>,
+        answer: Answer,
+    }
+
+    fn s(expect: &str, answer: &str) -> Step {
+        raw(expect, answer.as_bytes())
+    }
+
+    fn raw(expect: &str, answer: &[u8]) -> Step {
+        Step {
+            expect: expect.as_bytes().to_vec(),
+            answer: Answer::Bytes(answer.to_vec()),
+        }
+    }
+
+    fn hang_up(expect: &str) -> Step {
+        Step {
+            expect: expect.as_bytes().to_vec(),
+            answer: Answer::Close,
+        }
+    }
+
+    /// Everything the scripted instrument received, and what it did not like.
+    #[derive(Clone, Default)]
+    struct Log {
+        lines: Arc<Mutex<Vec<String>>>,
+        problems: Arc<Mutex<Vec<String>>>,
+    }
+
+    impl Log {
+        fn lines(&self) -> Vec<String> {
+            self.lines.lock().expect("log").clone()
+        }
+        fn count(&self, line: &str) -> usize {
+            self.lines().iter().filter(|l| *l == line).count()
+        }
+        fn len(&self) -> usize {
+            self.lines.lock().expect("log").len()
+        }
+        fn assert_clean(&self) {
+            let p = self.problems.lock().expect("log");
+            assert!(p.is_empty(), "script deviations: {p:?}");
+        }
+    }
+
+    /// A scripted instrument on the far end of an in-memory duplex: each received line (up to
+    /// LF) must be the next step's, and gets that step's answer.
+    fn peer(steps: Vec<Step>) -> (DuplexStream, Log, tokio::task::JoinHandle<()>) {
+        let (ours, mut theirs) = tokio::io::duplex(4096);
+        let log = Log::default();
+        let l = log.clone();
+        let task = tokio::spawn(async move {
+            let mut steps = steps.into_iter();
+            let mut buf = Vec::new();
+            let mut chunk = [0u8; 256];
+            loop {
+                let n = match tokio::time::timeout(Duration::from_secs(10), theirs.read(&mut chunk))
+                    .await
+                {
+                    Ok(Ok(n)) if n > 0 => n,
+                    _ => return,
+                };
+                buf.extend_from_slice(&chunk[..n]);
+                while let Some(i) = buf.iter().position(|&b| b == b'\n') {
+                    let line: Vec<u8> = buf.drain(..=i).collect();
+                    let text = String::from_utf8_lossy(&line).into_owned();
+                    l.lines.lock().expect("log").push(text.clone());
+                    let Some(step) = steps.next() else {
+                        l.problems
+                            .lock()
+                            .expect("log")
+                            .push(format!("unexpected line {text:?}"));
+                        continue;
+                    };
+                    if step.expect != line {
+                        l.problems.lock().expect("log").push(format!(
+                            "expected {:?}, got {text:?}",
+                            String::from_utf8_lossy(&step.expect)
+                        ));
+                    }
+                    match step.answer {
+                        Answer::Bytes(b) => {
+                            if !b.is_empty() && theirs.write_all(&b).await.is_err() {
+                                return;
+                            }
+                        }
+                        Answer::Close => return,
+                    }
+                }
+            }
+        });
+        (ours, log, task)
+    }
+
+    fn settings() -> PulserSettings {
+        PulserSettings {
+            period_s: 1e-4,
+            pulses_per_trigger: 10,
+            trigger: TriggerSource::Software,
+            width_s: 1e-8,
+            delay_s: 0.0,
+        }
+    }
+
+    // ---- the exact sessions --------------------------------------------------------------
+
+    fn bnc_connect() -> Vec<Step> {
+        let mut v = vec![s("*IDN?\r\n", BNC_ID)];
+        v.extend(bnc_disarm());
+        v
+    }
+
+    fn bnc_disarm() -> Vec<Step> {
+        vec![
+            s(":PULSE0:STATE OFF\r\n", "ok\r\n"),
+            s(":PULSE0:STATE?\r\n", "0\r\n"),
+            s(":PULSE1:STATE OFF\r\n", "ok\r\n"),
+            s(":PULSE1:STATE?\r\n", "0\r\n"),
+        ]
+    }
+
+    fn bnc_configure() -> Vec<Step> {
+        vec![
+            s(":PULSE0:MODE BURS\r\n", "ok\r\n"),
+            s(":PULSE0:MODE?\r\n", "BURS\r\n"),
+            s(":PULSE0:BCO 10\r\n", "ok\r\n"),
+            s(":PULSE0:BCO?\r\n", "10\r\n"),
+            s(":PULSE0:PER 0.000100000000\r\n", "ok\r\n"),
+            s(":PULSE0:PER?\r\n", "0.000100000\r\n"),
+            s(":PULSE1:DELAY 0.000000000000\r\n", "ok\r\n"),
+            s(":PULSE1:DELAY?\r\n", "0.000000000\r\n"),
+            s(":PULSE1:WIDT 0.000000010000\r\n", "ok\r\n"),
+            s(":PULSE1:WIDT?\r\n", "0.000000010\r\n"),
+            s(":PULSE0:TRIG:MODE TRIG\r\n", "ok\r\n"),
+            s(":PULSE0:TRIG:MODE?\r\n", "TRIG\r\n"),
+        ]
+    }
+
+    fn bnc_arm() -> Vec<Step> {
+        vec![
+            s(":PULSE1:STATE ON\r\n", "ok\r\n"),
+            s(":PULSE1:STATE?\r\n", "1\r\n"),
+            s(":PULSE0:STATE ON\r\n", "ok\r\n"),
+            s(":PULSE0:STATE?\r\n", "1\r\n"),
+        ]
+    }
+
+    fn dg_lerr() -> Step {
+        s("LERR?\n", "0\r\n")
+    }
+
+    fn dg_connect() -> Vec<Step> {
+        let mut v = vec![s("*IDN?\n", DG_ID), s("*CLS\n", ""), dg_lerr()];
+        v.extend(dg_disarm());
+        v
+    }
+
+    fn dg_disarm() -> Vec<Step> {
+        vec![s("INHB 1\n", ""), dg_lerr(), s("INHB?\n", "1\r\n")]
+    }
+
+    fn dg_configure() -> Vec<Step> {
+        vec![
+            s("BURM 1\n", ""),
+            dg_lerr(),
+            s("BURM?\n", "1\r\n"),
+            s("BURC 10\n", ""),
+            dg_lerr(),
+            s("BURC?\n", "10\r\n"),
+            s("BURP 0.000100000000\n", ""),
+            dg_lerr(),
+            s("BURP?\n", "+0.000100000000\r\n"),
+            s("DLAY 2,0,0.000000000000\n", ""),
+            dg_lerr(),
+            s("DLAY? 2\n", "0,+0.000000000000\r\n"),
+            s("DLAY 3,2,0.000000010000\n", ""),
+            dg_lerr(),
+            s("DLAY? 3\n", "2,+0.000000010000\r\n"),
+            s("TSRC 5\n", ""),
+            dg_lerr(),
+            s("TSRC?\n", "5\r\n"),
+        ]
+    }
+
+    fn dg_arm() -> Vec<Step> {
+        vec![s("INHB 0\n", ""), dg_lerr(), s("INHB?\n", "0\r\n")]
+    }
+
+    fn script(parts: Vec<Vec<Step>>) -> Vec<Step> {
+        parts.into_iter().flatten().collect()
+    }
+
+    fn expected_lines(parts: &[Vec<Step>]) -> Vec<String> {
+        parts
+            .iter()
+            .flatten()
+            .map(|s| String::from_utf8_lossy(&s.expect).into_owned())
+            .collect()
+    }
+
+    /// Prefixes each answer of a BNC script with the echo of its command line.
+    fn with_echo(steps: Vec<Step>) -> Vec<Step> {
+        steps
+            .into_iter()
+            .map(|st| {
+                let mut answer = st.expect.clone();
+                if let Answer::Bytes(b) = st.answer {
+                    answer.extend_from_slice(&b);
+                }
+                Step {
+                    expect: st.expect,
+                    answer: Answer::Bytes(answer),
+                }
+            })
+            .collect()
+    }
+
+    async fn full_session(dialect: Dialect, steps: Vec<Step>, want: Vec<String>) {
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, dialect, T, "test")
+            .await
+            .expect("connect");
+        assert!(!p.is_armed(), "outputs are off after connect");
+        assert!(p.identity().is_some());
+        let sent_before = log.len();
+        assert!(matches!(p.fire().await, Err(PulserError::NotArmed)));
+        assert_eq!(log.len(), sent_before, "a refused fire sends nothing");
+        p.configure(&settings()).await.expect("configure");
+        p.arm().await.expect("arm");
+        assert!(p.is_armed());
+        let err = p.configure(&settings()).await.expect_err("armed");
+        assert!(matches!(err, PulserError::InvalidSetting { .. }), "{err}");
+        p.fire().await.expect("fire");
+        p.disarm().await.expect("disarm");
+        assert!(!p.is_armed());
+        assert!(matches!(p.fire().await, Err(PulserError::NotArmed)));
+        let info = p.describe();
+        assert_eq!(info.role, DeviceRole::Pulser);
+        assert!(info
+            .settings
+            .iter()
+            .any(|s| s.name == "period" && s.unit.as_deref() == Some("s")));
+        assert_eq!(p.retries(), 0);
+        assert_eq!(p.resyncs(), 0);
+        log.assert_clean();
+        assert_eq!(log.lines(), want);
+    }
+
+    #[tokio::test]
+    async fn bnc575_session_exact_bytes() {
+        let parts = vec![
+            bnc_connect(),
+            bnc_configure(),
+            bnc_arm(),
+            vec![s("*TRG\r\n", "ok\r\n")],
+            bnc_disarm(),
+        ];
+        let want = expected_lines(&parts);
+        full_session(BNC, script(parts), want).await;
+    }
+
+    #[tokio::test]
+    async fn bnc575_session_with_echo() {
+        let parts = vec![
+            bnc_connect(),
+            bnc_configure(),
+            bnc_arm(),
+            vec![s("*TRG\r\n", "ok\r\n")],
+            bnc_disarm(),
+        ];
+        let want = expected_lines(&parts);
+        full_session(
+            Dialect::Bnc575 { echo: true },
+            with_echo(script(parts)),
+            want,
+        )
+        .await;
+    }
+
+    #[tokio::test]
+    async fn dg645_session_exact_bytes() {
+        let parts = vec![
+            dg_connect(),
+            dg_configure(),
+            dg_arm(),
+            vec![s("*TRG\n", ""), dg_lerr()],
+            dg_disarm(),
+        ];
+        let want = expected_lines(&parts);
+        full_session(DG, script(parts), want).await;
+    }
+
+    #[tokio::test]
+    async fn describe_names_backend_and_identity() {
+        let (stream, _log, _peer) = peer(bnc_connect());
+        let p = SerialPulser::with_stream(stream, BNC, T, "/dev/ttyTEST")
+            .await
+            .expect("connect");
+        let info = p.describe();
+        assert_eq!(info.backend, "bnc575");
+        assert_eq!(info.identity, "BNC,575-4,31415,2.4.1");
+        assert!(info.model.contains("BNC 575"), "{}", info.model);
+        assert!(info
+            .settings
+            .iter()
+            .any(|s| s.name == "port" && s.value == "/dev/ttyTEST"));
+        let (stream, _log, _peer) = peer(dg_connect());
+        let p = SerialPulser::with_stream(stream, DG, T, "dg")
+            .await
+            .expect("connect");
+        assert_eq!(p.describe().backend, "dg645");
+        assert_eq!(p.dialect(), DG);
+        assert_eq!(default_baud(BNC), 38_400);
+        assert_eq!(default_baud(DG), 9_600);
+    }
+
+    #[tokio::test]
+    async fn a_wrong_instrument_is_refused_and_left_alone() {
+        let (stream, log, _peer) = peer(vec![s("*IDN?\r\n", DG_ID)]);
+        let err = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect_err("a DG645 is not a BNC 575");
+        assert!(matches!(err, PulserError::Device(ref m) if m.contains("not a BNC 575")), "{err}");
+        let (stream, _log2, _peer2) = peer(vec![s("*IDN?\n", BNC_ID)]);
+        let err = SerialPulser::with_stream(stream, DG, T, "p")
+            .await
+            .expect_err("a BNC 575 is not a DG645");
+        assert!(matches!(err, PulserError::Device(ref m) if m.contains("not a DG645")), "{err}");
+        tokio::task::yield_now().await;
+        // Nothing was sent to the wrong instrument after its identity, not even on drop.
+        assert_eq!(log.lines(), vec!["*IDN?\r\n".to_owned()]);
+    }
+
+    // ---- instrument errors -------------------------------------------------------------
+
+    fn kind_of(e: &PulserError) -> &'static str {
+        match e {
+            PulserError::Disconnected(_) => "disconnected",
+            PulserError::Timeout { .. } => "timeout",
+            PulserError::InvalidSetting { .. } => "invalid-setting",
+            PulserError::Device(_) => "device",
+            PulserError::Protocol(_) => "protocol",
+            PulserError::NotArmed => "not-armed",
+        }
+    }
+
+    #[tokio::test]
+    async fn bnc575_error_codes_become_typed_errors() {
+        for (code, want) in [
+            ("?5", "invalid-setting"),
+            ("?9", "invalid-setting"),
+            ("?3", "protocol"),
+            ("?1", "protocol"),
+            ("?8", "device"),
+            ("?42", "device"),
+        ] {
+            let steps = script(vec![
+                bnc_connect(),
+                vec![
+                    s(":PULSE0:MODE BURS\r\n", "ok\r\n"),
+                    s(":PULSE0:MODE?\r\n", "BURS\r\n"),
+                    s(":PULSE0:BCO 10\r\n", "ok\r\n"),
+                    s(":PULSE0:BCO?\r\n", "10\r\n"),
+                    s(":PULSE0:PER 0.000100000000\r\n", &format!("{code}\r\n")),
+                ],
+            ]);
+            let (stream, log, _peer) = peer(steps);
+            let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+                .await
+                .expect("connect");
+            let err = p.configure(&settings()).await.expect_err(code);
+            assert_eq!(kind_of(&err), want, "{code}: {err}");
+            if let PulserError::InvalidSetting { setting, .. } = &err {
+                assert_eq!(setting, "period_s");
+            }
+            // An instrument error is a complete answer: no retry, no re-sync.
+            assert_eq!(p.retries(), 0, "{code}");
+            assert_eq!(p.resyncs(), 0, "{code}");
+            log.assert_clean();
+            // A failed configuration cannot be armed.
+            let err = p.arm().await.expect_err("not configured");
+            assert!(matches!(err, PulserError::InvalidSetting { .. }));
+        }
+    }
+
+    #[tokio::test]
+    async fn dg645_error_queue_codes_become_typed_errors() {
+        for (code, want) in [
+            ("10", "invalid-setting"),
+            ("12", "invalid-setting"),
+            ("111", "protocol"),
+            ("15", "device"),
+            ("16", "device"),
+            ("77", "device"),
+        ] {
+            let steps = script(vec![
+                dg_connect(),
+                vec![s("BURM 1\n", ""), s("LERR?\n", &format!("{code}\r\n"))],
+            ]);
+            let (stream, log, _peer) = peer(steps);
+            let mut p = SerialPulser::with_stream(stream, DG, T, "p")
+                .await
+                .expect("connect");
+            let err = p.configure(&settings()).await.expect_err(code);
+            assert_eq!(kind_of(&err), want, "{code}: {err}");
+            assert_eq!(p.retries(), 0);
+            log.assert_clean();
+        }
+    }
+
+    #[tokio::test]
+    async fn a_readback_that_disagrees_is_refused() {
+        let steps = script(vec![
+            bnc_connect(),
+            vec![
+                s(":PULSE0:MODE BURS\r\n", "ok\r\n"),
+                s(":PULSE0:MODE?\r\n", "BURS\r\n"),
+                s(":PULSE0:BCO 10\r\n", "ok\r\n"),
+                s(":PULSE0:BCO?\r\n", "9\r\n"),
+            ],
+        ]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        let err = p.configure(&settings()).await.expect_err("readback");
+        assert!(
+            matches!(&err, PulserError::InvalidSetting { setting, message }
+                if setting == "pulses_per_trigger" && message.contains("reads back 9")),
+            "{err}"
+        );
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn invalid_settings_are_refused_before_any_byte() {
+        let (stream, log, _peer) = peer(bnc_connect());
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        let n = log.len();
+        for bad in [
+            PulserSettings {
+                period_s: 0.0,
+                ..settings()
+            },
+            PulserSettings {
+                width_s: 2e-4,
+                ..settings()
+            },
+            PulserSettings {
+                pulses_per_trigger: 0,
+                ..settings()
+            },
+            PulserSettings {
+                period_s: 1e4,
+                width_s: 1e-6,
+                pulses_per_trigger: 1000,
+                ..settings()
+            },
+        ] {
+            let err = p.configure(&bad).await.expect_err("invalid");
+            assert!(matches!(err, PulserError::InvalidSetting { .. }), "{err}");
+        }
+        assert_eq!(log.len(), n);
+    }
+
+    // ---- lost, garbled and cut answers ---------------------------------------------------
+
+    async fn armed_bnc(extra: Vec<Step>) -> (SerialPulser<DuplexStream>, Log) {
+        let steps = script(vec![bnc_connect(), bnc_configure(), bnc_arm(), extra]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        p.configure(&settings()).await.expect("configure");
+        p.arm().await.expect("arm");
+        (p, log)
+    }
+
+    async fn armed_dg(extra: Vec<Step>) -> (SerialPulser<DuplexStream>, Log) {
+        let steps = script(vec![dg_connect(), dg_configure(), dg_arm(), extra]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, DG, T, "p")
+            .await
+            .expect("connect");
+        p.configure(&settings()).await.expect("configure");
+        p.arm().await.expect("arm");
+        (p, log)
+    }
+
+    #[tokio::test]
+    async fn a_lost_fire_answer_is_a_timeout_and_never_resent() {
+        let (mut p, log) = armed_bnc(script(vec![
+            vec![s("*TRG\r\n", ""), s("*IDN?\r\n", BNC_ID)],
+            bnc_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("no answer");
+        assert!(
+            matches!(&err, PulserError::Timeout { operation } if operation == "fire"),
+            "{err}"
+        );
+        assert_eq!(log.count("*TRG\r\n"), 1, "a fire is sent once");
+        assert!(p.is_armed(), "the unit may still be armed");
+        p.disarm().await.expect("disarm after a lost answer");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn a_garbled_fire_answer_is_a_protocol_error_and_never_resent() {
+        let (mut p, log) = armed_bnc(script(vec![
+            vec![
+                raw("*TRG\r\n", b"\x93\xfe\xa0\x81\r\n"),
+                s("*IDN?\r\n", BNC_ID),
+            ],
+            bnc_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("garbled");
+        assert!(matches!(err, PulserError::Protocol(_)), "{err}");
+        assert_eq!(log.count("*TRG\r\n"), 1);
+        assert_eq!(p.resyncs(), 1);
+        p.disarm().await.expect("disarm");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn a_cut_off_fire_answer_is_a_protocol_error() {
+        let (mut p, log) = armed_bnc(script(vec![
+            vec![s("*TRG\r\n", "o"), s("*IDN?\r\n", BNC_ID)],
+            bnc_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("partial");
+        assert!(
+            matches!(&err, PulserError::Protocol(m) if m.contains("cut off")),
+            "{err}"
+        );
+        assert_eq!(log.count("*TRG\r\n"), 1);
+        p.disarm().await.expect("disarm");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn dg645_fire_confirmation_faults() {
+        // Lost LERR? answer.
+        let (mut p, log) = armed_dg(script(vec![
+            vec![s("*TRG\n", ""), s("LERR?\n", ""), s("*IDN?\n", DG_ID)],
+            dg_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("no LERR answer");
+        assert!(
+            matches!(&err, PulserError::Timeout { operation } if operation == "fire"),
+            "{err}"
+        );
+        assert_eq!(log.count("*TRG\n"), 1);
+        p.disarm().await.expect("disarm");
+        log.assert_clean();
+        // Cut-off LERR? answer.
+        let (mut p, log) = armed_dg(script(vec![
+            vec![s("*TRG\n", ""), s("LERR?\n", "0"), s("*IDN?\n", DG_ID)],
+            dg_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("partial");
+        assert!(matches!(err, PulserError::Protocol(_)), "{err}");
+        p.disarm().await.expect("disarm");
+        log.assert_clean();
+        // A queued error for the trigger.
+        let (mut p, log) = armed_dg(script(vec![
+            vec![s("*TRG\n", ""), s("LERR?\n", "15\r\n")],
+            dg_disarm(),
+        ]))
+        .await;
+        let err = p.fire().await.expect_err("not allowed");
+        assert!(matches!(err, PulserError::Device(_)), "{err}");
+        assert_eq!(p.resyncs(), 0);
+        p.disarm().await.expect("disarm");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn idempotent_commands_are_retried_after_resync() {
+        // Disarm's first line loses its answer once, its read-back is garbled once.
+        let steps = script(vec![
+            bnc_connect(),
+            vec![
+                s(":PULSE0:STATE OFF\r\n", ""),
+                s("*IDN?\r\n", BNC_ID),
+                s(":PULSE0:STATE OFF\r\n", "ok\r\n"),
+                raw(":PULSE0:STATE?\r\n", b"\xff\xfe\r\n"),
+                s("*IDN?\r\n", BNC_ID),
+                s(":PULSE0:STATE?\r\n", "0\r\n"),
+                s(":PULSE1:STATE OFF\r\n", "ok\r\n"),
+                s(":PULSE1:STATE?\r\n", "0\r\n"),
+            ],
+        ]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        p.disarm().await.expect("disarm rides out the faults");
+        assert_eq!(p.retries(), 2);
+        assert_eq!(p.resyncs(), 2);
+        assert_eq!(log.count(":PULSE0:STATE OFF\r\n"), 2 + 1);
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn retries_stop_after_the_limit() {
+        let mut extra = Vec::new();
+        for _ in 0..=MAX_RETRIES {
+            extra.push(s(":PULSE0:STATE OFF\r\n", ""));
+            extra.push(s("*IDN?\r\n", BNC_ID));
+        }
+        extra.push(s(":PULSE1:STATE OFF\r\n", "ok\r\n"));
+        extra.push(s(":PULSE1:STATE?\r\n", "0\r\n"));
+        let (mut p, log) = armed_bnc(extra).await;
+        let err = p.disarm().await.expect_err("never answered");
+        assert!(
+            matches!(&err, PulserError::Timeout { operation } if operation == "set-armed"),
+            "{err}"
+        );
+        assert_eq!(
+            log.count(":PULSE0:STATE OFF\r\n"),
+            1 + 1 + MAX_RETRIES as usize
+        );
+        // The second disarm line was still attempted.
+        assert_eq!(log.count(":PULSE1:STATE OFF\r\n"), 2);
+        assert!(p.is_armed(), "an unconfirmed disarm leaves the flag set");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn arming_is_not_retried_and_a_failed_arm_disarms() {
+        let steps = script(vec![
+            bnc_connect(),
+            bnc_configure(),
+            vec![
+                s(":PULSE1:STATE ON\r\n", "ok\r\n"),
+                s(":PULSE1:STATE?\r\n", "1\r\n"),
+                s(":PULSE0:STATE ON\r\n", ""),
+                s("*IDN?\r\n", BNC_ID),
+            ],
+            bnc_disarm(),
+        ]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        p.configure(&settings()).await.expect("configure");
+        let err = p.arm().await.expect_err("lost answer");
+        assert!(matches!(err, PulserError::Timeout { .. }), "{err}");
+        assert_eq!(log.count(":PULSE0:STATE ON\r\n"), 1);
+        assert!(!p.is_armed(), "the failed arm was undone");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn stale_lines_are_not_taken_as_answers() {
+        let steps = script(vec![
+            bnc_connect(),
+            vec![
+                s(":PULSE0:MODE BURS\r\n", "ok\r\nok\r\n?3\r\n"),
+                s(":PULSE0:MODE?\r\n", "BURS\r\n"),
+            ],
+        ]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        // Give the extra lines time to arrive before the read-back is sent.
+        p.apply(&PulserCommand::SetBurstMode(true))
+            .await
+            .expect("the read-back is paired with its own answer");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn a_hang_up_is_a_disconnect_for_good() {
+        let (mut p, log) = armed_bnc(vec![hang_up("*TRG\r\n")]).await;
+        let err = p.fire().await.expect_err("gone");
+        assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
+        let err = p.disarm().await.expect_err("still gone");
+        assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
+        let err = p.fire().await.expect_err("still gone");
+        assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
+        assert_eq!(log.count("*TRG\r\n"), 1);
+        assert!(p.describe().settings.iter().any(|s| s.name == "disconnected"));
+    }
+
+    #[tokio::test]
+    async fn fire_needs_the_software_trigger() {
+        let internal = PulserSettings {
+            trigger: TriggerSource::Internal,
+            ..settings()
+        };
+        let steps = script(vec![
+            dg_connect(),
+            vec![
+                s("BURM 0\n", ""),
+                dg_lerr(),
+                s("BURM?\n", "0\r\n"),
+                s("TRAT 10000.0000000\n", ""),
+                dg_lerr(),
+                s("TRAT?\n", "10000.0000000\r\n"),
+                s("DLAY 2,0,0.000000000000\n", ""),
+                dg_lerr(),
+                s("DLAY? 2\n", "0,+0.000000000000\r\n"),
+                s("DLAY 3,2,0.000000010000\n", ""),
+                dg_lerr(),
+                s("DLAY? 3\n", "2,+0.000000010000\r\n"),
+                s("TSRC 0\n", ""),
+                dg_lerr(),
+                s("TSRC?\n", "0\r\n"),
+            ],
+            dg_arm(),
+        ]);
+        let (stream, log, _peer) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, DG, T, "p")
+            .await
+            .expect("connect");
+        p.configure(&internal).await.expect("configure internal");
+        p.arm().await.expect("arm");
+        let n = log.len();
+        let err = p.fire().await.expect_err("internal trigger");
+        assert!(matches!(err, PulserError::InvalidSetting { .. }), "{err}");
+        assert_eq!(log.len(), n, "no trigger sent");
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn dropping_an_armed_driver_writes_the_disarm_lines() {
+        let steps = script(vec![
+            bnc_connect(),
+            bnc_configure(),
+            bnc_arm(),
+            vec![s(":PULSE0:STATE OFF\r\n", ""), s(":PULSE1:STATE OFF\r\n", "")],
+        ]);
+        let (stream, log, task) = peer(steps);
+        let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
+            .await
+            .expect("connect");
+        p.configure(&settings()).await.expect("configure");
+        p.arm().await.expect("arm");
+        drop(p);
+        tokio::time::timeout(Duration::from_secs(2), task)
+            .await
+            .expect("peer ends")
+            .expect("peer task");
+        let lines = log.lines();
+        assert_eq!(
+            &lines[lines.len() - 2..],
+            &[
+                ":PULSE0:STATE OFF\r\n".to_owned(),
+                ":PULSE1:STATE OFF\r\n".to_owned()
+            ]
+        );
+        log.assert_clean();
+    }
+
+    #[tokio::test]
+    async fn a_port_that_cannot_be_opened_is_disconnected() {
+        let sel = SerialSelector::Path("/dev/nonexistent-r3dcgi-pulser".into());
+        let err = SerialPulser::bnc575(&sel, T).await.expect_err("no port");
+        assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
+        let err = SerialPulser::dg645(&sel, T).await.expect_err("no port");
+        assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
+    }
+}

@@ -5,6 +5,7 @@
 //! detector that implement the same traits as the real drivers.
 
 pub mod devices;
+pub mod emulated;
 pub mod faults;
 pub mod physics;
 pub mod scene;

@@ -37,6 +37,8 @@ pub fn request(
         bins: default_bins(),
         image_size: 64,
         timing: SimTiming::Fast,
+        backend: r3dcgi::run::Backend::Sim,
+        faults: Vec::new(),
         out: out.to_path_buf(),
     }
 }
