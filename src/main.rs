@@ -290,11 +290,14 @@ fn usage_error(message: impl std::fmt::Display) -> ExitCode {
     ExitCode::from(2)
 }
 
-
 /// Exit code of a library error: 1 for I/O (the input was fine), 2 for bad input.
 fn library_error(e: &r3dcgi::Error) -> ExitCode {
     eprintln!("error: {e}");
-    ExitCode::from(if matches!(e, r3dcgi::Error::Io { .. }) { 1 } else { 2 })
+    ExitCode::from(if matches!(e, r3dcgi::Error::Io { .. }) {
+        1
+    } else {
+        2
+    })
 }
 
 fn print_layout_text(s: &r3dcgi::imaging::layout::LayoutSummary) {
@@ -321,7 +324,8 @@ fn print_layout_text(s: &r3dcgi::imaging::layout::LayoutSummary) {
     outln!("total cells          {}", s.total_cells);
     outln!(
         "mirrors per cell     {} .. {}",
-        s.mirrors_per_cell_min, s.mirrors_per_cell_max
+        s.mirrors_per_cell_min,
+        s.mirrors_per_cell_max
     );
 }
 
@@ -363,16 +367,31 @@ fn main() -> ExitCode {
             PtuCommand::Info { file, json } => match r3dcgi::ptu::info(&file) {
                 Ok(summary) => {
                     if json {
-                        outln!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
+                        outln!(
+                            "{}",
+                            serde_json::to_string_pretty(&summary).unwrap_or_default()
+                        );
                     } else {
                         let c = &summary.counts;
-                        outln!("record type          {} (0x{:08x})", summary.record_type, summary.record_type_code);
-                        outln!("resolution           {:?} s (global {:?} s)", summary.resolution_s, summary.global_resolution_s);
+                        outln!(
+                            "record type          {} (0x{:08x})",
+                            summary.record_type,
+                            summary.record_type_code
+                        );
+                        outln!(
+                            "resolution           {:?} s (global {:?} s)",
+                            summary.resolution_s,
+                            summary.global_resolution_s
+                        );
                         outln!("records              {}", c.records);
                         for (ch, n) in &c.photons_per_channel {
                             outln!("photons channel {ch:<4} {n}");
                         }
-                        outln!("overflow records     {} ({} overflows)", c.overflow_records, c.overflows);
+                        outln!(
+                            "overflow records     {} ({} overflows)",
+                            c.overflow_records,
+                            c.overflows
+                        );
                         for (mask, n) in &c.markers_per_mask {
                             outln!("markers mask {mask:<7} {n}");
                         }
@@ -390,12 +409,16 @@ fn main() -> ExitCode {
                 offset_ps,
                 out,
                 json,
-            } => match r3dcgi::ptu::histograms(&file, marker, bin_width_ps, bins, offset_ps, &out) {
-                Ok(report) => {
-                    if json {
-                        outln!("{}", serde_json::to_string_pretty(&report).unwrap_or_default());
-                    } else {
-                        outln!(
+            } => {
+                match r3dcgi::ptu::histograms(&file, marker, bin_width_ps, bins, offset_ps, &out) {
+                    Ok(report) => {
+                        if json {
+                            outln!(
+                                "{}",
+                                serde_json::to_string_pretty(&report).unwrap_or_default()
+                            );
+                        } else {
+                            outln!(
                             "{} patterns x {} bins into {}; {} photons binned, {} before the first marker, {} outside the window",
                             report.patterns,
                             report.bins,
@@ -404,16 +427,20 @@ fn main() -> ExitCode {
                             report.dropped_before_first_marker,
                             report.dropped_outside_window
                         );
+                        }
+                        ExitCode::SUCCESS
                     }
-                    ExitCode::SUCCESS
+                    Err(e) => library_error(&e),
                 }
-                Err(e) => library_error(&e),
-            },
+            }
         },
         Command::Devices { json } => {
             let found = r3dcgi_drivers::discovery::list_devices();
             if json {
-                outln!("{}", serde_json::to_string_pretty(&found).unwrap_or_default());
+                outln!(
+                    "{}",
+                    serde_json::to_string_pretty(&found).unwrap_or_default()
+                );
             } else if found.is_empty() {
                 outln!("no D4100 on USB and no serial port found");
             } else {
@@ -426,7 +453,14 @@ fn main() -> ExitCode {
                         None => "usable".to_owned(),
                         Some(r) => format!("not usable: {r}"),
                     };
-                    outln!("{} {}{} {} ({})", d.bus, d.location, ids, d.description.as_deref().unwrap_or(""), state);
+                    outln!(
+                        "{} {}{} {} ({})",
+                        d.bus,
+                        d.location,
+                        ids,
+                        d.description.as_deref().unwrap_or(""),
+                        state
+                    );
                 }
             }
             ExitCode::SUCCESS

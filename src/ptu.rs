@@ -10,7 +10,14 @@ pub const MAX_FILE_BYTES: u64 = 4 << 30;
 fn read(path: &Path) -> Result<Vec<u8>> {
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if meta.len() > MAX_FILE_BYTES {
-        return Err(Error::invalid("FILE", format!("{} is {} bytes; at most {MAX_FILE_BYTES}", path.display(), meta.len())));
+        return Err(Error::invalid(
+            "FILE",
+            format!(
+                "{} is {} bytes; at most {MAX_FILE_BYTES}",
+                path.display(),
+                meta.len()
+            ),
+        ));
     }
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
@@ -46,15 +53,28 @@ pub struct HistogramReport {
 /// Splits the T3 stream of `path` at every marker with a bit of `marker_mask`, histograms each
 /// segment's micro times (`bins` bins of `bin_width_ps` from `offset_ps`) and writes
 /// `histograms.npy` (M x bins, u32) into `out`.
-pub fn histograms(path: &Path, marker_mask: u8, bin_width_ps: u64, bins: usize, offset_ps: i64, out: &Path) -> Result<HistogramReport> {
+pub fn histograms(
+    path: &Path,
+    marker_mask: u8,
+    bin_width_ps: u64,
+    bins: usize,
+    offset_ps: i64,
+    out: &Path,
+) -> Result<HistogramReport> {
     if marker_mask == 0 {
-        return Err(Error::invalid("marker", "must be a non-zero marker bitmask (e.g. 4 for marker input 3)"));
+        return Err(Error::invalid(
+            "marker",
+            "must be a non-zero marker bitmask (e.g. 4 for marker input 3)",
+        ));
     }
     if bin_width_ps == 0 {
         return Err(Error::invalid("bin_width_ps", "must be at least 1 ps"));
     }
     if bins == 0 || bins > ptu::MAX_BINS {
-        return Err(Error::invalid("bins", format!("must be in 1..={}, got {bins}", ptu::MAX_BINS)));
+        return Err(Error::invalid(
+            "bins",
+            format!("must be in 1..={}, got {bins}", ptu::MAX_BINS),
+        ));
     }
     let bytes = read(path)?;
     let header = ptu::Header::parse(&bytes).map_err(|e| ptu_error(path, e))?;
@@ -64,7 +84,8 @@ pub fn histograms(path: &Path, marker_mask: u8, bin_width_ps: u64, bins: usize, 
     let h = ptu::histogram_file(&bytes, &config).map_err(|e| ptu_error(path, e))?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let file = out.join("histograms.npy");
-    let arr = ndarray::Array2::from_shape_vec((h.patterns(), h.bins), h.counts.clone()).map_err(|e| Error::io(&file, e))?;
+    let arr = ndarray::Array2::from_shape_vec((h.patterns(), h.bins), h.counts.clone())
+        .map_err(|e| Error::io(&file, e))?;
     ndarray_npy::write_npy(&file, &arr).map_err(|e| Error::io(&file, e))?;
     Ok(HistogramReport {
         patterns: h.patterns(),

@@ -301,17 +301,25 @@ pub async fn simulate(
     let model = ForwardModel::new(&scene, layout.projection(), &hints, req.bins)?;
     let world = SimWorld::new(model, noise_seed(req.seed), req.timing);
     if req.backend == Backend::Sim && !req.faults.is_empty() {
-        return Err(Error::invalid("inject", "faults are injected into the emulators: use --backend emulated"));
+        return Err(Error::invalid(
+            "inject",
+            "faults are injected into the emulators: use --backend emulated",
+        ));
     }
     // The emulators live as long as this value; dropping it at the end shuts them down.
     let mut emulated = None;
     let mut rig = match req.backend {
         Backend::Sim => world.rig(),
         Backend::Emulated => {
-            let mut e = r3dcgi_sim::emulated::EmulatedRig::start(&world, FaultPlan::new(&req.faults))
-                .await
-                .map_err(|e| Error::invalid("backend", format!("cannot start the emulated rig: {e}")))?;
-            let rig = e.take_rig();
+            let mut e =
+                r3dcgi_sim::emulated::EmulatedRig::start(&world, FaultPlan::new(&req.faults))
+                    .await
+                    .map_err(|e| {
+                        Error::invalid("backend", format!("cannot start the emulated rig: {e}"))
+                    })?;
+            let rig = e
+                .take_rig()
+                .ok_or_else(|| Error::invalid("backend", "the emulated rig was already taken"))?;
             emulated = Some(e);
             rig
         }
@@ -362,6 +370,7 @@ pub async fn simulate(
             .iter()
             .flat_map(|h| h.counts.iter().copied())
             .collect(),
+        saturated: outcome.histograms.iter().map(|h| h.saturated).collect(),
     };
     write_raw(&req.out, &outcome.patterns, &histograms)?;
     let (slices, reconstruct_s) = reconstruct_and_write(
@@ -410,7 +419,8 @@ pub fn reconstruct_folder(
         // A wrong path is the user's to fix, not a failing disk.
         std::io::ErrorKind::NotFound => Error::RunFolder {
             path: spec_path.display().to_string(),
-            message: "not found: a run folder holds spec.json, patterns.npy and histograms.npy".into(),
+            message: "not found: a run folder holds spec.json, patterns.npy and histograms.npy"
+                .into(),
         },
         _ => Error::io(&spec_path, e),
     })?;
@@ -470,7 +480,11 @@ pub fn reconstruct_folder(
         backend: spec.backend.clone(),
         layout: layout.summary(),
         field_radius_mm: layout.field_radius_mm(),
-        patterns: if spec.patterns > 0 { spec.patterns } else { patterns.len() },
+        patterns: if spec.patterns > 0 {
+            spec.patterns
+        } else {
+            patterns.len()
+        },
         patterns_completed: patterns.len(),
         sampling_ratio: spec.sampling_ratio,
         seed: spec.seed,
@@ -689,7 +703,11 @@ pub fn write_raw(dir: &Path, patterns: &PatternSet, histograms: &HistogramSet) -
         histograms.counts.clone(),
     )
     .map_err(|e| Error::io(&h, e))?;
-    ndarray_npy::write_npy(&h, &arr).map_err(|e| Error::io(&h, e))
+    ndarray_npy::write_npy(&h, &arr).map_err(|e| Error::io(&h, e))?;
+    let s = dir.join("saturated.npy");
+    let mut flags: Vec<u8> = histograms.saturated.iter().map(|&f| u8::from(f)).collect();
+    flags.resize(histograms.len(), 0);
+    ndarray_npy::write_npy(&s, &ndarray::Array1::from_vec(flags)).map_err(|e| Error::io(&s, e))
 }
 
 /// Reads and checks `patterns.npy` and `histograms.npy` of a run folder.
@@ -731,9 +749,26 @@ pub fn read_raw(dir: &Path, cells: usize, bins: usize) -> Result<(PatternSet, Hi
             ),
         ));
     }
+    // The detector's saturation flags, one per pattern; older folders and external data may
+    // have none.
+    let s = dir.join("saturated.npy");
+    let saturated = if s.is_file() {
+        let flags: ndarray::Array1<u8> = ndarray_npy::read_npy(&s)
+            .map_err(|e| folder_err(&s, format!("not an M-long u8 array: {e}")))?;
+        if flags.len() != hist.nrows() {
+            return Err(folder_err(
+                &s,
+                format!("has {} flags for {} histograms", flags.len(), hist.nrows()),
+            ));
+        }
+        flags.iter().map(|&f| f != 0).collect()
+    } else {
+        Vec::new()
+    };
     let histograms = HistogramSet {
         bins,
         counts: hist.iter().copied().collect(),
+        saturated,
     };
     Ok((patterns, histograms))
 }

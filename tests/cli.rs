@@ -274,13 +274,20 @@ fn bad_simulate_and_reconstruct_inputs_exit_2() {
 }
 
 fn fixture(name: &str) -> String {
-    format!("{}/firmware-protocols/tests/fixtures/ptu/{name}", env!("CARGO_MANIFEST_DIR"))
+    format!(
+        "{}/firmware-protocols/tests/fixtures/ptu/{name}",
+        env!("CARGO_MANIFEST_DIR")
+    )
 }
 
 #[test]
 fn ptu_info_reports_the_counts_of_the_real_files() {
     let out = r3dcgi(&["ptu", "info", &fixture("hydraharp_v2_t3.ptu"), "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(v["record_type_code"], 0x0101_0304);
     assert_eq!(v["counts"]["records"], 106_349);
@@ -289,7 +296,12 @@ fn ptu_info_reports_the_counts_of_the_real_files() {
     assert_eq!(v["counts"]["overflow_records"], 28_466);
     assert_eq!(v["counts"]["overflows"], 48_827);
     assert_eq!(v["counts"]["last_photon_time"], 49_999_358u64);
-    let out = r3dcgi(&["ptu", "info", &fixture("hydraharp_v2_t3_markers.ptu"), "--json"]);
+    let out = r3dcgi(&[
+        "ptu",
+        "info",
+        &fixture("hydraharp_v2_t3_markers.ptu"),
+        "--json",
+    ]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(v["counts"]["markers_per_mask"]["4"], 50);
     assert_eq!(v["counts"]["markers_per_mask"]["8"], 50);
@@ -301,15 +313,45 @@ fn ptu_info_reports_the_counts_of_the_real_files() {
 fn ptu_histograms_writes_one_row_per_marker_segment() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = r3dcgi(&[
-        "ptu", "histograms", &fixture("hydraharp_v2_t3_markers.ptu"), "--marker", "4", "--bin-width-ps", "16",
-        "--bins", "1600", "--out", dir.path().to_str().expect("utf8"), "--json",
+        "ptu",
+        "histograms",
+        &fixture("hydraharp_v2_t3_markers.ptu"),
+        "--marker",
+        "4",
+        "--bin-width-ps",
+        "16",
+        "--bins",
+        "1600",
+        "--out",
+        dir.path().to_str().expect("utf8"),
+        "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let h: ndarray::Array2<u32> = ndarray_npy::read_npy(dir.path().join("histograms.npy")).expect("npy");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let h: ndarray::Array2<u32> =
+        ndarray_npy::read_npy(dir.path().join("histograms.npy")).expect("npy");
     assert_eq!(h.dim(), (50, 1600));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
-    assert_eq!(h.iter().map(|&c| u64::from(c)).sum::<u64>(), v["photons_binned"].as_u64().expect("count"));
-    let bad = r3dcgi(&["ptu", "histograms", &fixture("hydraharp_v2_t3.ptu"), "--marker", "0", "--bin-width-ps", "16", "--bins", "10", "--out", "/tmp/x"]);
+    assert_eq!(
+        h.iter().map(|&c| u64::from(c)).sum::<u64>(),
+        v["photons_binned"].as_u64().expect("count")
+    );
+    let bad = r3dcgi(&[
+        "ptu",
+        "histograms",
+        &fixture("hydraharp_v2_t3.ptu"),
+        "--marker",
+        "0",
+        "--bin-width-ps",
+        "16",
+        "--bins",
+        "10",
+        "--out",
+        "/tmp/x",
+    ]);
     assert_eq!(bad.status.code(), Some(2));
     let not_ptu = r3dcgi(&["ptu", "info", env!("CARGO_MANIFEST_DIR")]);
     assert_ne!(not_ptu.status.code(), Some(0));
@@ -318,7 +360,11 @@ fn ptu_histograms_writes_one_row_per_marker_segment() {
 #[test]
 fn devices_lists_what_it_finds_without_failing() {
     let out = r3dcgi(&["devices", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     for d in v.as_array().expect("array") {
         assert!(d["usable"].is_boolean());

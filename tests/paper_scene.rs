@@ -126,7 +126,13 @@ fn the_same_seed_repeats_the_run_bit_for_bit() {
 #[test]
 fn a_hand_written_minimal_spec_reconstructs_data_recorded_elsewhere() {
     let dir = tempfile::tempdir().expect("tempdir");
-    run(&request("pentagram", LayoutSpec::retina(8, 40, 25.0), 0.5, 5, dir.path()));
+    run(&request(
+        "pentagram",
+        LayoutSpec::retina(8, 40, 25.0),
+        0.5,
+        5,
+        dir.path(),
+    ));
     let elsewhere = tempfile::tempdir().expect("tempdir");
     for f in ["patterns.npy", "histograms.npy"] {
         std::fs::copy(dir.path().join(f), elsewhere.path().join(f)).expect("copy");
@@ -142,7 +148,11 @@ fn a_hand_written_minimal_spec_reconstructs_data_recorded_elsewhere() {
     assert!(s.slices[0].snr_db.is_none() && s.slices[0].rrr.is_none());
     assert!(elsewhere.path().join("slice_0.png").is_file());
     // A spec with an unknown field is refused, naming it.
-    std::fs::write(elsewhere.path().join("spec.json"), spec.replace("\"layout\"", "\"layuot\"")).expect("spec");
+    std::fs::write(
+        elsewhere.path().join("spec.json"),
+        spec.replace("\"layout\"", "\"layuot\""),
+    )
+    .expect("spec");
     let err = reconstruct_folder(elsewhere.path(), None, None).expect_err("typo");
     assert!(err.to_string().contains("layuot"), "{err}");
 }

@@ -60,6 +60,9 @@ fn retina_beats_cartesian_in_snr_and_redundancy() {
     let (c_rrr, c_rer) = (cr.rrr.expect("truth"), cr.rer.expect("truth"));
     assert!((r_rrr + r_rer - 1.0).abs() < 1e-12 && (c_rrr + c_rer - 1.0).abs() < 1e-12);
     // Paper: 0.14 against 0.82. Ours counts every cell the star touches as effective.
-    assert!(r_rrr < 0.5 * c_rrr, "RRR retina {r_rrr} vs cartesian {c_rrr}");
+    assert!(
+        r_rrr < 0.5 * c_rrr,
+        "RRR retina {r_rrr} vs cartesian {c_rrr}"
+    );
     assert!(c_rrr > 0.8);
 }

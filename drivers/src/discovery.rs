@@ -103,7 +103,7 @@ fn list_usb() -> Vec<FoundDevice> {
 /// Why libusb refused to open a device, in words an operator can act on.
 pub fn usb_open_reason(e: rusb::Error) -> String {
     match e {
-        rusb::Error::Access => "permission denied: install deploy/udev rules (0451:af32/af33) or run as a member of the plugdev group".into(),
+        rusb::Error::Access => "permission denied: install deploy/99-r3dcgi.rules (0451:af32/af33) and add the user to its group".into(),
         rusb::Error::Busy => "in use by another program or driver".into(),
         rusb::Error::NoDevice => "unplugged while being opened".into(),
         other => format!("cannot open: {other}"),

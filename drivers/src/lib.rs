@@ -6,6 +6,7 @@
 //! engine can react to the class of failure (retry a timeout, give up on a disconnect) while the
 //! message keeps the device's own detail.
 
+pub mod d4100;
 pub mod describe;
 pub mod detector;
 pub mod discovery;
@@ -15,6 +16,8 @@ pub mod pulser;
 pub mod pulser_serial;
 pub mod rig;
 pub mod serial;
+pub mod tbd;
+pub mod tttr;
 pub mod usb;
 
 pub use describe::{DeviceInfo, DeviceRole, Setting};

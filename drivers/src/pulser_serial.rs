@@ -44,6 +44,11 @@ use crate::serial::SerialSelector;
 /// dependency on tokio-serial.
 pub use tokio_serial::{SerialPort, SerialStream};
 
+/// The sans-IO wire format both this driver and the byte-level emulators build on, re-exported
+/// so that the simulator crate speaks exactly the same dialect definitions without depending on
+/// the protocol crate itself.
+pub use r3dcgi_firmware_protocols::pulser as protocol;
+
 /// Baud rate of the BNC 575 unless its front panel was changed: every public driver of the
 /// unit opens it at 38400 8N1.
 pub const BNC575_BAUD: u32 = 38_400;
@@ -55,6 +60,10 @@ pub const DG645_BAUD: u32 = 9_600;
 /// this leaves a wide margin, while a dead instrument still lets a whole disarm fail inside the
 /// engine's two-second make-safe step.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_millis(300);
+
+/// Longest reply deadline accepted; a longer one is clamped. No instrument needs more, and the
+/// bound keeps deadline arithmetic far from overflow whatever a caller passes.
+pub const MAX_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// How often an idempotent command is resent after a lost or garbled answer. Two retries ride
 /// out a burst of line noise; more would only delay the report of a real fault.
@@ -92,6 +101,8 @@ enum Wire {
     Closed(String),
     /// A line arrived but was not a valid answer, or was an instrument error.
     Reply(PulserProtocolError),
+    /// The command could not be encoded, so nothing was sent.
+    Local(PulserProtocolError),
 }
 
 impl Wire {
@@ -103,7 +114,7 @@ impl Wire {
             Wire::Timeout | Wire::Cut(_) => true,
             Wire::Reply(PulserProtocolError::Instrument(_)) => false,
             Wire::Reply(_) => true,
-            Wire::Closed(_) => false,
+            Wire::Closed(_) | Wire::Local(_) => false,
         }
     }
 }
@@ -207,7 +218,7 @@ where
             stream,
             dialect,
             reader: ReplyReader::new(dialect),
-            timeout: timeout.max(Duration::from_millis(1)),
+            timeout: timeout.clamp(Duration::from_millis(1), MAX_TIMEOUT),
             label: label.into(),
             identity: None,
             settings: None,
@@ -291,15 +302,19 @@ where
                 self.timeout.as_secs_f64()
             )),
             Wire::Closed(why) => PulserError::Disconnected(format!("{}: {why}", self.label)),
-            Wire::Reply(e) => self.protocol_error(cmd, &e),
+            Wire::Reply(e) | Wire::Local(e) => self.protocol_error(cmd, &e),
         }
     }
 
     fn protocol_error(&self, cmd: &PulserCommand, e: &PulserProtocolError) -> PulserError {
+        let setting = match e {
+            PulserProtocolError::InvalidValue { setting, .. } => field_name(setting),
+            _ => setting_name(cmd),
+        };
         match e.kind() {
             PulserErrorKind::InvalidSetting | PulserErrorKind::Unsupported => {
                 PulserError::InvalidSetting {
-                    setting: setting_name(cmd).to_owned(),
+                    setting: setting.to_owned(),
                     message: format!("{}: {}: {e}", self.label, cmd.name()),
                 }
             }
@@ -382,7 +397,7 @@ where
 
     /// Starts `cmd` in the reader and writes it.
     async fn send(&mut self, cmd: &PulserCommand) -> Result<Instant, Wire> {
-        let bytes = self.reader.begin(cmd).map_err(Wire::Reply)?;
+        let bytes = self.reader.begin(cmd).map_err(Wire::Local)?;
         let deadline = Instant::now() + self.timeout;
         self.write(&bytes, deadline).await?;
         Ok(deadline)
@@ -415,7 +430,7 @@ where
         loop {
             match self.read_reply(deadline).await {
                 Ok(Reply::Identity(_)) => return Ok(()),
-                Err(w @ (Wire::Timeout | Wire::Cut(_) | Wire::Closed(_))) => {
+                Err(w @ (Wire::Timeout | Wire::Cut(_) | Wire::Closed(_) | Wire::Local(_))) => {
                     self.reader.abandon();
                     self.unterminated = 0;
                     return Err(w);
@@ -425,7 +440,7 @@ where
                     if self.reader.pending().is_none() {
                         self.reader
                             .begin(&PulserCommand::Identify)
-                            .map_err(Wire::Reply)?;
+                            .map_err(Wire::Local)?;
                     }
                 }
             }
@@ -617,10 +632,9 @@ where
             });
         }
         let setup = self.setup_for(settings)?;
-        let commands = self
-            .dialect
-            .configure_commands(&setup)
-            .map_err(|e| self.protocol_error(&PulserCommand::SetPeriod(setup.period_s), &e))?;
+        let commands = self.dialect.configure_commands(&setup).map_err(|e| {
+            self.protocol_error(&PulserCommand::SetTriggerSource(setup.trigger), &e)
+        })?;
         // A half-applied configuration must not be armed.
         self.settings = None;
         for cmd in &commands {
@@ -703,6 +717,18 @@ fn setting_name(cmd: &PulserCommand) -> &'static str {
     }
 }
 
+/// The [`PulserSettings`] field behind a protocol-level setting name (as the encoder reports
+/// it), for the same reason as [`setting_name`].
+fn field_name(protocol_setting: &str) -> &'static str {
+    match protocol_setting {
+        "period" | "trigger interval" => "period_s",
+        "width" => "width_s",
+        "delay" => "delay_s",
+        "pulses per trigger" => "pulses_per_trigger",
+        _ => "trigger",
+    }
+}
+
 fn describe_command(cmd: &PulserCommand) -> String {
     match cmd.set_value() {
         Some(v) => format!("{} {}", cmd.name(), describe_value(&v)),
@@ -738,7 +764,7 @@ mod tests {
 
     const BNC: Dialect = Dialect::Bnc575 { echo: false };
     const DG: Dialect = Dialect::Dg645;
-    const T: Duration = Duration::from_millis(100);
+    const T: Duration = Duration::from_millis(200);
     const BNC_ID: &str = "BNC,575-4,31415,2.4.1\r\n";
     const DG_ID: &str = "Stanford Research Systems,DG645,s/n001776,ver1.14.10E\r\n";
 
@@ -1058,10 +1084,16 @@ mod tests {
             .iter()
             .any(|s| s.name == "port" && s.value == "/dev/ttyTEST"));
         let (stream, _log, _peer) = peer(dg_connect());
-        let p = SerialPulser::with_stream(stream, DG, T, "dg")
+        // An absurd deadline is clamped rather than overflowing.
+        let p = SerialPulser::with_stream(stream, DG, Duration::MAX, "dg")
             .await
             .expect("connect");
         assert_eq!(p.describe().backend, "dg645");
+        assert!(p
+            .describe()
+            .settings
+            .iter()
+            .any(|s| s.name == "reply_timeout" && s.value == MAX_TIMEOUT.as_secs_f64()));
         assert_eq!(p.dialect(), DG);
         assert_eq!(default_baud(BNC), 38_400);
         assert_eq!(default_baud(DG), 9_600);
@@ -1073,12 +1105,18 @@ mod tests {
         let err = SerialPulser::with_stream(stream, BNC, T, "p")
             .await
             .expect_err("a DG645 is not a BNC 575");
-        assert!(matches!(err, PulserError::Device(ref m) if m.contains("not a BNC 575")), "{err}");
+        assert!(
+            matches!(err, PulserError::Device(ref m) if m.contains("not a BNC 575")),
+            "{err}"
+        );
         let (stream, _log2, _peer2) = peer(vec![s("*IDN?\n", BNC_ID)]);
         let err = SerialPulser::with_stream(stream, DG, T, "p")
             .await
             .expect_err("a BNC 575 is not a DG645");
-        assert!(matches!(err, PulserError::Device(ref m) if m.contains("not a DG645")), "{err}");
+        assert!(
+            matches!(err, PulserError::Device(ref m) if m.contains("not a DG645")),
+            "{err}"
+        );
         tokio::task::yield_now().await;
         // Nothing was sent to the wrong instrument after its identity, not even on drop.
         assert_eq!(log.lines(), vec!["*IDN?\r\n".to_owned()]);
@@ -1215,6 +1253,16 @@ mod tests {
             let err = p.configure(&bad).await.expect_err("invalid");
             assert!(matches!(err, PulserError::InvalidSetting { .. }), "{err}");
         }
+        // Valid in general, but more than the wire can carry: named by its settings field.
+        let far = PulserSettings {
+            delay_s: 2e4,
+            ..settings()
+        };
+        let err = p.configure(&far).await.expect_err("unencodable");
+        assert!(
+            matches!(&err, PulserError::InvalidSetting { setting, .. } if setting == "delay_s"),
+            "{err}"
+        );
         assert_eq!(log.len(), n);
     }
 
@@ -1424,7 +1472,7 @@ mod tests {
         let mut p = SerialPulser::with_stream(stream, BNC, T, "p")
             .await
             .expect("connect");
-        // Give the extra lines time to arrive before the read-back is sent.
+        // The extra lines after the first answer must be dropped, not paired with the read-back.
         p.apply(&PulserCommand::SetBurstMode(true))
             .await
             .expect("the read-back is paired with its own answer");
@@ -1441,7 +1489,11 @@ mod tests {
         let err = p.fire().await.expect_err("still gone");
         assert!(matches!(err, PulserError::Disconnected(_)), "{err}");
         assert_eq!(log.count("*TRG\r\n"), 1);
-        assert!(p.describe().settings.iter().any(|s| s.name == "disconnected"));
+        assert!(p
+            .describe()
+            .settings
+            .iter()
+            .any(|s| s.name == "disconnected"));
     }
 
     #[tokio::test]
@@ -1490,7 +1542,10 @@ mod tests {
             bnc_connect(),
             bnc_configure(),
             bnc_arm(),
-            vec![s(":PULSE0:STATE OFF\r\n", ""), s(":PULSE1:STATE OFF\r\n", "")],
+            vec![
+                s(":PULSE0:STATE OFF\r\n", ""),
+                s(":PULSE1:STATE OFF\r\n", ""),
+            ],
         ]);
         let (stream, log, task) = peer(steps);
         let mut p = SerialPulser::with_stream(stream, BNC, T, "p")

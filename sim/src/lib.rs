@@ -6,6 +6,7 @@
 
 pub mod devices;
 pub mod emulated;
+pub mod emulators;
 pub mod faults;
 pub mod physics;
 pub mod scene;

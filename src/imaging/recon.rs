@@ -54,6 +54,9 @@ pub struct HistogramSet {
     pub bins: usize,
     /// Counts, `M x bins`.
     pub counts: Vec<u32>,
+    /// Patterns the detector flagged as saturated (empty: none flagged). A flagged pattern's
+    /// counts are a lower bound somewhere, so every slice drops it.
+    pub saturated: Vec<bool>,
 }
 
 impl HistogramSet {
@@ -301,9 +304,11 @@ fn reconstruct_slice(
     let mut saturated = 0;
     for i in 0..m {
         let row = &histograms.row(i)[window.first_bin..window.end_bin];
-        if settings
-            .saturation_counts
-            .is_some_and(|cap| row.iter().any(|&c| c >= cap))
+        let flagged = histograms.saturated.get(i).copied().unwrap_or(false);
+        if flagged
+            || settings
+                .saturation_counts
+                .is_some_and(|cap| row.iter().any(|&c| c >= cap))
         {
             saturated += 1;
             continue;
@@ -453,7 +458,14 @@ mod tests {
                 counts[i * nb + k] = per;
             }
         }
-        (p, HistogramSet { bins: nb, counts })
+        (
+            p,
+            HistogramSet {
+                bins: nb,
+                counts,
+                saturated: Vec::new(),
+            },
+        )
     }
 
     #[test]
@@ -506,7 +518,11 @@ mod tests {
         for i in 0..10 {
             counts[i * 100 + 50] = 1000 + i as u32;
         }
-        let h = HistogramSet { bins: 100, counts };
+        let h = HistogramSet {
+            bins: 100,
+            counts,
+            saturated: Vec::new(),
+        };
         let r = reconstruct(&settings, &p, &h);
         assert_eq!(r.len(), 1);
         assert!(r[0]
@@ -519,6 +535,7 @@ mod tests {
             counts: (0..1000)
                 .map(|i| if i % 100 == 50 { 500 } else { 0 })
                 .collect(),
+            saturated: Vec::new(),
         };
         let r = reconstruct(&settings, &PatternSet::bernoulli(1, 10, 16), &h);
         assert!(r[0]
@@ -532,11 +549,13 @@ mod tests {
         let h = HistogramSet {
             bins: 50,
             counts: vec![0; 500],
+            saturated: Vec::new(),
         };
         assert!(detect_slices(&h, bins(50), 1e-10, 4).is_empty());
         let h = HistogramSet {
             bins: 50,
             counts: vec![],
+            saturated: Vec::new(),
         };
         assert!(detect_slices(&h, bins(50), 1e-10, 4).is_empty());
     }

@@ -1,0 +1,812 @@
+//! The real D4100 driver against the byte-level D4100 emulator: identity and init, frames that
+//! land exactly on the emulated mirrors (and in the simulated light), the wire cost of partial
+//! uploads against the protocol minimum, park, the external trigger, the bootloader and FPGA
+//! paths, reconnection, and every USB fault at a chosen pattern.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use r3dcgi_drivers::d4100::protocol::usb::{PID_LOADER, PID_RUNNING};
+use r3dcgi_drivers::d4100::protocol::{
+    global_reset, load_control, load_data, minimum_for, rows_to_send, Config, EngineOptions,
+    Register, RegisterWrite, RowSelection, Transfer, VendorRequest, WireStats,
+};
+use r3dcgi_drivers::d4100::{execute, D4100Options, UsbOpener, D4100};
+use r3dcgi_drivers::usb::{TracingTransport, UsbTransport, WireEvent};
+use r3dcgi_drivers::{
+    BinSettings, Dmd, DmdError, DmdFrame, ErrorKind, MirrorSet, Projection, PulserSettings,
+    TriggerSource, DMD_COLS, DMD_ROWS,
+};
+use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions, FpgaImage};
+use r3dcgi_sim::faults::{Fault, FaultPlan, Injection};
+use r3dcgi_sim::physics::ForwardModel;
+use r3dcgi_sim::scene::Scene;
+use r3dcgi_sim::{SimTiming, SimWorld};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const ROW_BYTES: usize = DMD_COLS / 8;
+
+/// A world on the pentagram scene with two cells: the central 40 x 40 mirrors (on the star) and
+/// a corner block (background).
+fn world_and_cells() -> (ForwardModel, Vec<MirrorSet>) {
+    let scene = Scene::builtin("pentagram").expect("scene");
+    let projection = Projection::fit_field(25.0);
+    let mut centre = MirrorSet::new();
+    let mut corner = MirrorSet::new();
+    for r in 364..404u16 {
+        for c in 492..532u16 {
+            centre.push_mirror(r, c);
+        }
+    }
+    for r in 10..20u16 {
+        for c in 10..20u16 {
+            corner.push_mirror(r, c);
+        }
+    }
+    let cells = vec![centre, corner];
+    let bins = BinSettings {
+        bin_width_s: 100e-12,
+        bins: 1024,
+        offset_s: 0.0,
+    };
+    let model = ForwardModel::new(&scene, projection, &cells, bins).expect("model");
+    (model, cells)
+}
+
+fn world() -> SimWorld {
+    SimWorld::new(world_and_cells().0, 7, SimTiming::Fast)
+}
+
+fn board(options: EmulatorOptions) -> EmulatedD4100 {
+    EmulatedD4100::new(options)
+}
+
+/// Driver options for tests: short reconnect backoff is not needed (the defaults give up in
+/// about 350 ms), but a short transfer timeout keeps a hang from stalling the suite.
+fn options() -> D4100Options {
+    D4100Options {
+        transfer_timeout: Duration::from_millis(200),
+        ..D4100Options::default()
+    }
+}
+
+/// A frame lighting random mirrors of random rows (each row in with probability `density`).
+fn random_frame(rng: &mut ChaCha8Rng, density: f64) -> DmdFrame {
+    let mut bytes = vec![0u8; DMD_ROWS * ROW_BYTES];
+    for r in 0..DMD_ROWS {
+        if rng.random_bool(density) {
+            for b in &mut bytes[r * ROW_BYTES..(r + 1) * ROW_BYTES] {
+                *b = rng.random();
+            }
+            bytes[r * ROW_BYTES + rng.random_range(0..ROW_BYTES)] |= 1;
+        }
+    }
+    DmdFrame::from_bytes(bytes).expect("size")
+}
+
+/// A frame lighting exactly the listed rows (a row-specific pattern).
+fn rows_frame(rows: impl IntoIterator<Item = usize>) -> DmdFrame {
+    let mut f = DmdFrame::dark();
+    for r in rows {
+        for c in (r % 5..DMD_COLS).step_by(3) {
+            f.set(r, c, true);
+        }
+    }
+    f
+}
+
+/// A retina layout's frame: half the mirrors lit at random inside the 25 mm field, which at
+/// 0.0658 mm/mirror is a disc of 380 mirrors' radius around the array centre.
+fn retina_frame(rng: &mut ChaCha8Rng) -> DmdFrame {
+    let p = Projection::fit_field(25.0);
+    let radius = 25.0 / p.mm_per_mirror;
+    let mut f = DmdFrame::dark();
+    for r in 0..DMD_ROWS {
+        for c in 0..DMD_COLS {
+            let dy = r as f64 + 0.5 - DMD_ROWS as f64 / 2.0;
+            let dx = c as f64 + 0.5 - DMD_COLS as f64 / 2.0;
+            if dx * dx + dy * dy <= radius * radius && rng.random_bool(0.5) {
+                f.set(r, c, true);
+            }
+        }
+    }
+    f
+}
+
+/// The frame shifted down by one row, its top row dark: what priming the row pointer with an
+/// empty row cycle produces.
+fn shifted_down(frame: &DmdFrame) -> DmdFrame {
+    let mut bytes = vec![0u8; ROW_BYTES];
+    for r in 0..DMD_ROWS - 1 {
+        bytes.extend_from_slice(frame.row(r).expect("row"));
+    }
+    DmdFrame::from_bytes(bytes).expect("size")
+}
+
+type Traces = Arc<Mutex<Vec<Arc<Mutex<Vec<WireEvent>>>>>>;
+
+/// An opener whose every handle is traced; the traces of all (re)connections are kept.
+fn traced_opener(emu: &EmulatedD4100) -> (UsbOpener, Traces) {
+    let traces: Traces = Arc::new(Mutex::new(Vec::new()));
+    let (board, keep) = (emu.clone(), traces.clone());
+    let opener: UsbOpener = Box::new(move || {
+        let handle = board.open(PID_RUNNING)?;
+        let (traced, trace) = TracingTransport::new(handle);
+        keep.lock().expect("lock").push(trace);
+        Ok(Box::new(traced) as Box<dyn UsbTransport>)
+    });
+    (opener, traces)
+}
+
+fn events(traces: &Traces) -> Vec<WireEvent> {
+    let all = traces.lock().expect("lock");
+    let mut out = Vec::new();
+    for t in all.iter() {
+        out.extend(t.lock().expect("lock").iter().cloned());
+    }
+    out
+}
+
+/// (control transfers, bulk transfers, bulk bytes) of a piece of trace.
+fn cost(events: &[WireEvent]) -> (usize, usize, usize) {
+    events.iter().fold((0, 0, 0), |(c, b, n), e| match e {
+        WireEvent::ControlIn { .. } | WireEvent::ControlOut { .. } => (c + 1, b, n),
+        WireEvent::BulkOut { len, .. } => (c, b + 1, n + len),
+        WireEvent::BulkIn { .. } => (c, b, n),
+    })
+}
+
+#[tokio::test]
+async fn open_checks_identity_and_runs_init() {
+    let emu = board(EmulatorOptions::default());
+    assert!(emu.test_patterns_active(), "power-up state");
+    let dmd = emu.connect_driver(options()).await.expect("opens");
+    let id = dmd.identity().expect("identity");
+    assert_eq!(id.fpga.version, 0xAC02);
+    assert_eq!((id.firmware.major, id.firmware.minor), (2, 0));
+    assert!(!id.loaded_fx2_firmware && !id.configured_fpga);
+    assert!(!emu.test_patterns_active(), "init hands the DMD to USB");
+    assert_eq!(emu.register(Register::Ctl2), 0x0018);
+    assert_eq!(emu.register(Register::BlockMode), 0);
+    assert_eq!(emu.sram(), DmdFrame::dark(), "SRAM cleared at connect");
+    assert_eq!(emu.pattern(), None, "connecting is no pattern");
+    let info = dmd.describe();
+    assert_eq!(info.backend, "emulated");
+    assert_eq!(info.model, "DLP Discovery 4100 (DLP7000)");
+    assert!(
+        info.identity.contains("FX2 firmware 2.0"),
+        "{}",
+        info.identity
+    );
+    let names: Vec<&str> = info.settings.iter().map(|s| s.name.as_str()).collect();
+    for want in [
+        "bit_order",
+        "ns_flip",
+        "rows_per_load",
+        "external_trigger",
+        "transfer_timeout",
+    ] {
+        assert!(names.contains(&want), "{names:?}");
+    }
+}
+
+#[tokio::test]
+async fn random_frames_land_exactly_on_the_mirrors_and_in_the_world() {
+    let w = world();
+    let emu = board(EmulatorOptions {
+        world: Some(w.clone()),
+        ..EmulatorOptions::default()
+    });
+    let mut dmd = emu.connect_driver(options()).await.expect("opens");
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let densities = [
+        0.02, 0.5, 1.0, 0.0, 0.1, 0.9, 0.3, 0.0, 0.05, 1.0, 0.6, 0.01,
+    ];
+    for (m, &density) in densities.iter().enumerate() {
+        let frame = random_frame(&mut rng, density);
+        let before = emu.displayed();
+        dmd.load_frame(&frame).await.expect("load");
+        assert_eq!(
+            emu.displayed(),
+            before,
+            "loading does not change the mirrors"
+        );
+        assert_eq!(emu.sram(), frame, "frame {m} in SRAM");
+        dmd.show_loaded().await.expect("show");
+        assert_eq!(emu.displayed(), frame, "frame {m} on the mirrors");
+        assert!(!w.is_parked());
+    }
+    assert_eq!(emu.log().world_shows, densities.len() as u64);
+    let c = emu.counters();
+    assert_eq!(
+        (c.rows_dropped, c.stale_rows_written, c.fifo_overflow_bytes),
+        (0, 0, 0)
+    );
+    assert_eq!(c.unaligned_bulk_transfers, 0);
+}
+
+#[tokio::test]
+async fn rows_that_go_dark_are_cleared() {
+    let emu = board(EmulatorOptions::default());
+    let mut dmd = emu.connect_driver(options()).await.expect("opens");
+    let a = rows_frame((10..20).chain([300, 767]));
+    let b = rows_frame([15, 400]);
+    for f in [&a, &b, &DmdFrame::dark(), &a, &a] {
+        dmd.load_frame(f).await.expect("load");
+        dmd.show_loaded().await.expect("show");
+        assert_eq!(&emu.displayed(), f);
+    }
+}
+
+#[tokio::test]
+async fn partial_uploads_cost_exactly_the_protocol_minimum() {
+    let emu = board(EmulatorOptions::default());
+    let (opener, traces) = traced_opener(&emu);
+    let mut dmd = D4100::with_opener(opener, options()).await.expect("opens");
+    let config = Config::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let full_a = random_frame(&mut rng, 1.0);
+    let full_b = random_frame(&mut rng, 1.0);
+    let retina_a = retina_frame(&mut rng);
+    let retina_b = retina_frame(&mut rng);
+    // Each upload sends the rows the frame or the one before it light.
+    let cases: Vec<(&str, DmdFrame)> = vec![
+        ("rows 0..384 after dark", rows_frame(0..384)),
+        ("rows 192..576 after 0..384", rows_frame(192..576)),
+        (
+            "every 9th row after 192..576",
+            rows_frame((0..DMD_ROWS).step_by(9)),
+        ),
+        ("one row after every 9th", rows_frame([500])),
+        ("dark after one row", DmdFrame::dark()),
+        ("dark after dark", DmdFrame::dark()),
+        ("full frame after dark", full_a),
+        ("full frame after full", full_b),
+        ("dark after full", DmdFrame::dark()),
+        ("retina after dark", retina_a.clone()),
+        ("retina after retina", retina_b),
+    ];
+    let mut sram = DmdFrame::dark();
+    println!("| upload | rows | control | bulk | bulk bytes | payload bytes |");
+    println!("| --- | --- | --- | --- | --- | --- |");
+    for (name, frame) in &cases {
+        let rows = rows_to_send(
+            frame,
+            RowSelection::Used {
+                previous: Some(&sram),
+            },
+            &config,
+        )
+        .expect("rows");
+        let want = minimum_for(&rows, &config).expect("minimum");
+        let start = events(&traces).len();
+        dmd.load_frame(frame).await.expect("load");
+        let trace = events(&traces);
+        let got = cost(&trace[start..]);
+        assert_eq!(
+            got,
+            (want.control_transfers, want.bulk_transfers, want.bulk_bytes),
+            "{name}"
+        );
+        let stats = dmd.wire_stats_last_upload().expect("stats");
+        assert_eq!(stats, want, "{name}");
+        println!(
+            "| {name} | {} | {} | {} | {} | {} |",
+            rows.len(),
+            want.control_transfers,
+            want.bulk_transfers,
+            want.bulk_bytes,
+            want.payload_bytes
+        );
+        dmd.show_loaded().await.expect("show");
+        assert_eq!(&emu.displayed(), frame, "{name}");
+        sram = frame.clone();
+    }
+    // The retina field spans 760 of the 768 rows.
+    assert_eq!(retina_a.rows_in_use().len(), 760);
+    // One shown frame = upload + global reset (7 control transfers).
+    let start = events(&traces).len();
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(
+        cost(&events(&traces)[start..]),
+        (WireStats::of(&global_reset()).control_transfers, 0, 0)
+    );
+}
+
+#[tokio::test]
+async fn park_floats_the_mirrors_and_parks_the_world() {
+    let w = world();
+    let emu = board(EmulatorOptions {
+        world: Some(w.clone()),
+        ..EmulatorOptions::default()
+    });
+    let mut dmd = emu.connect_driver(options()).await.expect("opens");
+    let f = rows_frame(100..140);
+    dmd.load_frame(&f).await.expect("load");
+    dmd.show_loaded().await.expect("show");
+    assert!(!w.is_parked() && !emu.is_parked());
+    dmd.park().await.expect("park");
+    assert!(emu.is_parked() && w.is_parked());
+    assert_eq!(
+        emu.displayed(),
+        DmdFrame::dark(),
+        "floating mirrors steer nothing"
+    );
+    dmd.park().await.expect("park is idempotent");
+    assert!(emu.is_parked() && w.is_parked());
+    dmd.show_loaded().await.expect("show again");
+    assert_eq!(emu.displayed(), f);
+    assert!(!w.is_parked());
+    let rig_report = {
+        let pulser = w.rig().pulser;
+        let detector = w.rig().detector;
+        let mut rig = r3dcgi_drivers::Rig {
+            dmd: Box::new(dmd),
+            pulser,
+            detector,
+        };
+        rig.make_safe().await
+    };
+    assert!(rig_report.dmd_parked, "{:?}", rig_report.errors);
+    assert!(emu.is_parked() && w.is_parked());
+}
+
+#[tokio::test]
+async fn external_trigger_switches_the_mirrors_and_has_a_deadline() {
+    let emu = board(EmulatorOptions::default());
+    let mut dmd = emu
+        .connect_driver(D4100Options {
+            external_trigger: true,
+            trigger_timeout: Duration::from_secs(2),
+            ..options()
+        })
+        .await
+        .expect("opens");
+    let a = rows_frame([1, 2, 3, 600]);
+    dmd.load_frame(&a).await.expect("load");
+    let trigger = async {
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        assert_eq!(emu.displayed(), DmdFrame::dark(), "waits for the trigger");
+        assert_eq!(emu.register(Register::Ctl2) & 0x20, 0x20, "EXTRESET armed");
+        assert!(emu.pulse_trigger(), "the staged reset fires");
+    };
+    let (shown, ()) = tokio::join!(dmd.show_loaded(), trigger);
+    shown.expect("show on trigger");
+    assert_eq!(emu.displayed(), a);
+    assert_eq!(emu.register(Register::Ctl2) & 0x20, 0, "EXTRESET released");
+    assert_eq!(emu.mirror_resets(), 1);
+
+    // No trigger: the wait ends at its deadline, the reset is disarmed, the mirrors stay.
+    let mut dmd = emu
+        .connect_driver(D4100Options {
+            external_trigger: true,
+            trigger_timeout: Duration::from_millis(60),
+            ..options()
+        })
+        .await
+        .expect("reopens");
+    let b = rows_frame([700]);
+    dmd.load_frame(&b).await.expect("load");
+    let shown_before = emu.displayed();
+    let started = Instant::now();
+    let e = dmd.show_loaded().await.expect_err("no trigger");
+    let waited = started.elapsed();
+    assert_eq!(e.kind(), ErrorKind::Timeout);
+    assert!(e.to_string().contains("external trigger"), "{e}");
+    assert!(
+        waited >= Duration::from_millis(60) && waited < Duration::from_secs(1),
+        "{waited:?}"
+    );
+    assert_eq!(emu.displayed(), shown_before);
+    assert_eq!(emu.register(Register::Ctl2) & 0x20, 0, "disarmed");
+    assert!(!emu.pulse_trigger(), "a late trigger switches nothing");
+    assert_eq!(emu.displayed(), shown_before);
+    // The next try with a trigger works.
+    let trigger = async {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        emu.pulse_trigger()
+    };
+    let (shown, fired) = tokio::join!(dmd.show_loaded(), trigger);
+    shown.expect("show");
+    assert!(fired);
+    assert_eq!(emu.displayed(), b);
+}
+
+/// An Intel-HEX record with its checksum.
+fn hex_record(kind: u8, address: u16, data: &[u8]) -> String {
+    let mut bytes = vec![data.len() as u8, (address >> 8) as u8, address as u8, kind];
+    bytes.extend_from_slice(data);
+    let sum = bytes.iter().fold(0u8, |s, b| s.wrapping_add(*b));
+    bytes.push(sum.wrapping_neg());
+    let hex: String = bytes.iter().map(|b| format!("{b:02X}")).collect();
+    format!(":{hex}\n")
+}
+
+#[tokio::test]
+async fn firmware_is_loaded_from_the_bootloader() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let image: Vec<u8> = (0..1500u32).map(|i| (i * 7 + 3) as u8).collect();
+    let mut text = String::from("# test firmware\n");
+    for (i, chunk) in image.chunks(16).enumerate() {
+        text.push_str(&hex_record(0, (i * 16) as u16, chunk));
+    }
+    text.push_str(&hex_record(0, 0x0E00, &[0xAA, 0xBB]));
+    text.push_str(&hex_record(1, 0, &[]));
+    let path = dir.path().join("d4100_fx2.hex");
+    std::fs::write(&path, text).expect("write hex");
+
+    let emu = board(EmulatorOptions {
+        needs_firmware: true,
+        ..EmulatorOptions::default()
+    });
+    assert_eq!(emu.pid(), Some(PID_LOADER));
+    let e = emu
+        .connect_driver(options())
+        .await
+        .expect_err("no firmware file");
+    assert_eq!(e.kind(), ErrorKind::Device);
+    assert!(
+        e.to_string().contains("0451:AF32") && e.to_string().contains("firmware"),
+        "{e}"
+    );
+    let bad = dir.path().join("bad.hex");
+    std::fs::write(&bad, ":0100000001FF\n").expect("write");
+    let e = emu
+        .connect_driver(D4100Options {
+            fx2_firmware: Some(bad),
+            ..options()
+        })
+        .await
+        .expect_err("bad hex");
+    assert!(e.to_string().contains("Intel HEX"), "{e}");
+
+    let with_fw = D4100Options {
+        fx2_firmware: Some(path),
+        ..options()
+    };
+    let mut dmd = emu
+        .connect_driver(with_fw.clone())
+        .await
+        .expect("loads and opens");
+    assert!(dmd.identity().expect("id").loaded_fx2_firmware);
+    assert_eq!(emu.pid(), Some(PID_RUNNING));
+    assert_eq!(emu.fx2_ram(0, image.len()), image);
+    assert_eq!(emu.fx2_ram(0x0E00, 2), vec![0xAA, 0xBB]);
+    assert_eq!(emu.log().firmware_loads, 1);
+    let f = rows_frame([42]);
+    dmd.load_frame(&f).await.expect("load");
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(emu.displayed(), f);
+
+    // A replug restarts the FX2 as the bootloader: the driver reloads the firmware itself.
+    emu.replug();
+    assert_eq!(emu.pid(), Some(PID_LOADER));
+    let g = rows_frame([43, 44]);
+    dmd.load_frame(&g)
+        .await
+        .expect("reconnects through the bootloader");
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(emu.displayed(), g);
+    assert_eq!(emu.log().firmware_loads, 2);
+    assert_eq!(dmd.reconnects(), 1);
+}
+
+#[tokio::test]
+async fn a_wrong_fpga_design_is_a_clear_error_unless_a_bitstream_is_given() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A short bitstream (the real one is 1,569,584 bytes) keeps the test fast.
+    let engine = EngineOptions {
+        bitstream_len: 1000,
+        ..EngineOptions::default()
+    };
+    let emu = board(EmulatorOptions {
+        fpga: FpgaImage::Foreign(0xAB02),
+        engine: engine.clone(),
+        ..EmulatorOptions::default()
+    });
+    let e = emu.connect_driver(options()).await.expect_err("wrong FPGA");
+    assert_eq!(e.kind(), ErrorKind::Device);
+    let msg = e.to_string();
+    assert!(
+        msg.contains("0xAB02") && msg.contains("D4000") && msg.contains("bitstream"),
+        "{msg}"
+    );
+    assert!(emu.test_patterns_active(), "nothing was initialised");
+
+    let bits = dir.path().join("D4100_GUI_FPGA.bin");
+    std::fs::write(&bits, vec![0x5A; 1000]).expect("write");
+    let dmd = emu
+        .connect_driver(D4100Options {
+            fpga_bitstream: Some(bits),
+            ..options()
+        })
+        .await
+        .expect("configures and opens");
+    let id = dmd.identity().expect("id");
+    assert!(id.configured_fpga);
+    assert_eq!(id.fpga.version, 0xAC02);
+    assert_eq!(emu.log().fpga_configurations, 1);
+    assert!(!emu.test_patterns_active());
+
+    // A DMD other than the DLP7000 is refused too.
+    let emu = board(EmulatorOptions {
+        engine: EngineOptions {
+            dmd_type: 15,
+            ..EngineOptions::default()
+        },
+        ..EmulatorOptions::default()
+    });
+    let e = emu.connect_driver(options()).await.expect_err("no DMD");
+    assert!(e.to_string().contains("DLP7000"), "{e}");
+}
+
+/// What one pattern's load and show returned.
+#[derive(Debug)]
+struct Outcome {
+    load: Result<(), DmdError>,
+    show: Result<(), DmdError>,
+}
+
+fn kind(r: &Result<(), DmdError>) -> &'static str {
+    match r {
+        Ok(()) => "ok",
+        Err(e) => e.kind().as_str(),
+    }
+}
+
+async fn run_with_fault(
+    fault: Fault,
+    at: u64,
+    patterns: u64,
+) -> (EmulatedD4100, D4100, Vec<(Outcome, bool)>) {
+    let w = world();
+    let emu = board(EmulatorOptions {
+        faults: FaultPlan::new(&[Injection {
+            fault,
+            at_pattern: at,
+        }]),
+        world: Some(w),
+        ..EmulatorOptions::default()
+    });
+    let mut dmd = emu.connect_driver(options()).await.expect("opens");
+    let mut rng = ChaCha8Rng::seed_from_u64(at + 100);
+    let mut out = Vec::new();
+    for _ in 0..patterns {
+        let frame = random_frame(&mut rng, 0.3);
+        let load = dmd.load_frame(&frame).await;
+        let show = dmd.show_loaded().await;
+        let right = emu.displayed() == frame;
+        out.push((Outcome { load, show }, right));
+    }
+    (emu, dmd, out)
+}
+
+#[tokio::test]
+async fn each_usb_fault_fails_the_named_pattern_with_its_kind() {
+    const K: u64 = 2;
+    const PATTERNS: u64 = 5;
+    println!("| fault | pattern | load | show | mirrors right |");
+    println!("| --- | --- | --- | --- | --- |");
+    for fault in [Fault::UsbTimeout, Fault::UsbStall, Fault::UsbDisconnect] {
+        let (emu, mut dmd, out) = run_with_fault(fault, K, PATTERNS).await;
+        for (m, (o, right)) in out.iter().enumerate() {
+            println!(
+                "| {} | {m} | {} | {} | {right} |",
+                fault.name(),
+                kind(&o.load),
+                kind(&o.show)
+            );
+            let m = m as u64;
+            if m < K {
+                assert!(
+                    o.load.is_ok() && o.show.is_ok() && *right,
+                    "{fault:?} {m}: {o:?}"
+                );
+                continue;
+            }
+            match fault {
+                Fault::UsbTimeout | Fault::UsbStall if m == K => {
+                    let want = if fault == Fault::UsbTimeout {
+                        ErrorKind::Timeout
+                    } else {
+                        ErrorKind::Device
+                    };
+                    let e = o.load.as_ref().expect_err("the faulted load");
+                    assert_eq!(e.kind(), want, "{e}");
+                    if let DmdError::Timeout { operation } = e {
+                        assert_eq!(operation, "load_frame");
+                    }
+                    // The show re-synchronises and uploads the frame again.
+                    assert!(o.show.is_ok() && *right, "{fault:?} {m}: {o:?}");
+                }
+                Fault::UsbTimeout | Fault::UsbStall => {
+                    assert!(
+                        o.load.is_ok() && o.show.is_ok() && *right,
+                        "{fault:?} {m}: {o:?}"
+                    );
+                }
+                _ => {
+                    assert_eq!(kind(&o.load), "disconnected", "{m}: {o:?}");
+                    assert_eq!(kind(&o.show), "disconnected", "{m}: {o:?}");
+                }
+            }
+        }
+        let faults = emu.log().faults;
+        assert_eq!(faults.first(), Some(&(fault, K)), "{faults:?}");
+        if fault == Fault::UsbDisconnect {
+            assert!(emu.open(PID_RUNNING).is_err(), "the opener fails too");
+            let started = Instant::now();
+            let e = dmd.park().await.expect_err("gone");
+            let took = started.elapsed();
+            assert_eq!(e.kind(), ErrorKind::Disconnected, "{e}");
+            assert!(took < Duration::from_secs(1), "reconnect bounded: {took:?}");
+        } else {
+            dmd.park().await.expect("park");
+            assert!(emu.is_parked());
+        }
+    }
+    // The first frame is pattern 0.
+    let (_, _, out) = run_with_fault(Fault::UsbStall, 0, 2).await;
+    assert_eq!(kind(&out[0].0.load), "device");
+    assert!(out[1].0.load.is_ok() && out[1].1);
+}
+
+#[tokio::test]
+async fn the_driver_reconnects_after_a_replug_or_power_cycle() {
+    let emu = board(EmulatorOptions::default());
+    let mut dmd = emu.connect_driver(options()).await.expect("opens");
+    let a = rows_frame([5, 6]);
+    dmd.load_frame(&a).await.expect("load");
+    dmd.show_loaded().await.expect("show");
+    emu.unplug();
+    let started = Instant::now();
+    let e = dmd
+        .load_frame(&rows_frame([9]))
+        .await
+        .expect_err("unplugged");
+    assert_eq!(e.kind(), ErrorKind::Disconnected);
+    assert!(started.elapsed() < Duration::from_secs(1));
+    emu.replug();
+    let b = rows_frame([7, 300]);
+    dmd.load_frame(&b).await.expect("reconnects");
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(emu.displayed(), b);
+    assert_eq!(dmd.reconnects(), 1);
+    // A power cycle loses everything (test patterns back on); the driver re-initialises.
+    emu.power_cycle();
+    let c = rows_frame([100]);
+    dmd.load_frame(&c).await.expect("reconnects");
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(emu.displayed(), c);
+    assert!(!emu.test_patterns_active());
+    assert_eq!(dmd.reconnects(), 2);
+    assert!(dmd
+        .describe()
+        .settings
+        .iter()
+        .any(|s| s.name == "reconnects" && s.value == serde_json::json!(2)));
+}
+
+/// Fires `pulses` laser pulses at whatever the world's mirrors show and returns the histogram.
+async fn histogram(w: &SimWorld, pulses: u32) -> Vec<u32> {
+    let mut rig = w.rig();
+    rig.pulser
+        .configure(&PulserSettings {
+            period_s: 1e-4,
+            pulses_per_trigger: pulses,
+            trigger: TriggerSource::Software,
+            width_s: 1e-8,
+            delay_s: 0.0,
+        })
+        .await
+        .expect("configure");
+    rig.pulser.arm().await.expect("arm");
+    rig.detector.begin_pattern(0).await.expect("begin");
+    rig.pulser.fire().await.expect("fire");
+    let h = rig.detector.end_pattern(0).await.expect("end");
+    rig.pulser.disarm().await.expect("disarm");
+    h.counts
+}
+
+#[tokio::test]
+async fn a_broken_upload_shows_up_as_a_shifted_image_in_the_light() {
+    let (model, _) = world_and_cells();
+    // A one-row shift matters where the target has a horizontal edge: light the row whose
+    // light differs most from the next row's.
+    let row_light = |r: usize| -> f64 {
+        let mut f = DmdFrame::dark();
+        for c in 0..DMD_COLS {
+            f.set(r, c, true);
+        }
+        model.illuminate_frame(&f).per_target.iter().sum()
+    };
+    let light: Vec<f64> = (0..DMD_ROWS).map(row_light).collect();
+    let edge = (0..DMD_ROWS - 1)
+        .max_by(|&a, &b| {
+            let d = |r: usize| (light[r] - light[r + 1]).abs();
+            d(a).total_cmp(&d(b))
+        })
+        .expect("rows");
+    assert!(
+        (light[edge] - light[edge + 1]).abs() > 0.5 * light[edge].max(light[edge + 1]),
+        "row {edge}: {} vs {}",
+        light[edge],
+        light[edge + 1]
+    );
+    let mut frame = DmdFrame::dark();
+    for c in 0..DMD_COLS {
+        frame.set(edge, c, true);
+    }
+    let shifted = shifted_down(&frame);
+    let (right_light, wrong_light) = (
+        model.illuminate_frame(&frame).per_target,
+        model.illuminate_frame(&shifted).per_target,
+    );
+    assert_ne!(right_light, wrong_light, "the shift must change the light");
+
+    // The "MATLAB bug": prime the pointer with an empty row cycle under ROWMD 3, then send the
+    // whole frame with ROWMD 1. Driven by hand on a board the real driver initialised.
+    let broken_world = SimWorld::new(model.clone(), 7, SimTiming::Fast);
+    let emu = board(EmulatorOptions {
+        world: Some(broken_world.clone()),
+        ..EmulatorOptions::default()
+    });
+    let _dmd = emu.connect_driver(options()).await.expect("opens");
+    let config = Config::default();
+    let write = |r: Register, v: u16| Transfer::from(RegisterWrite::new(r, v).to_request());
+    let mut seq = vec![write(Register::RowMode, 3)];
+    seq.extend(load_control());
+    seq.push(write(Register::RowMode, 1));
+    let bytes = frame.as_bytes();
+    seq.extend(load_data(&bytes[..384 * ROW_BYTES], &config).expect("rows"));
+    seq.extend(load_data(&bytes[384 * ROW_BYTES..], &config).expect("rows"));
+    seq.extend(global_reset());
+    let mut handle = emu.open(PID_RUNNING).expect("handle");
+    execute(&mut handle, &seq, Duration::from_secs(1)).expect("runs");
+    assert_eq!(
+        emu.displayed(),
+        shifted,
+        "the mirrors show the shifted frame"
+    );
+    assert_eq!(emu.counters().rows_dropped, 1, "the last row fell off");
+
+    // The same frame through the driver, on a second emulated board.
+    let right_world = SimWorld::new(model.clone(), 7, SimTiming::Fast);
+    let emu2 = board(EmulatorOptions {
+        world: Some(right_world.clone()),
+        ..EmulatorOptions::default()
+    });
+    let mut dmd = emu2.connect_driver(options()).await.expect("opens");
+    dmd.load_frame(&frame).await.expect("load");
+    dmd.show_loaded().await.expect("show");
+    assert_eq!(emu2.displayed(), frame);
+
+    // References: the simulated DMD showing the intended and the shifted frame.
+    let show = |f: DmdFrame| {
+        let w = SimWorld::new(model.clone(), 7, SimTiming::Fast);
+        async move {
+            let mut rig = w.rig();
+            rig.dmd.load_frame(&f).await.expect("load");
+            rig.dmd.show_loaded().await.expect("show");
+            w
+        }
+    };
+    let intended_world = show(frame.clone()).await;
+    let shifted_world = show(shifted).await;
+    const PULSES: u32 = 2000;
+    let broken = histogram(&broken_world, PULSES).await;
+    let right = histogram(&right_world, PULSES).await;
+    let intended = histogram(&intended_world, PULSES).await;
+    let wrong = histogram(&shifted_world, PULSES).await;
+    assert!(right.iter().map(|&c| u64::from(c)).sum::<u64>() > 100);
+    assert_eq!(right, intended, "the driver's upload lights what was meant");
+    assert_eq!(broken, wrong, "the broken upload lights the shifted frame");
+    assert_ne!(broken, intended, "and that is visible in the light");
+    let total = |h: &[u32]| h.iter().map(|&c| u64::from(c)).sum::<u64>() as f64;
+    let ratio = total(&broken) / total(&intended);
+    assert!(
+        (ratio - 1.0).abs() > 0.3,
+        "the one-row shift changes the returned light by {ratio:.2}x"
+    );
+}

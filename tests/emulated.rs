@@ -1,0 +1,163 @@
+//! The emulated backend: the real drivers against byte-level emulators of the D4100 (USB), the
+//! BNC 575 and the TBD (both on real pseudo-terminals), with fault injection.
+
+mod common;
+
+use common::request;
+use r3dcgi::acquire::RunStatus;
+use r3dcgi::imaging::layout::LayoutSpec;
+use r3dcgi::run::{simulate, Backend, Summary};
+use r3dcgi_sim::faults::Injection;
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+fn run(backend: Backend, faults: &[&str], seed: u64, out: &Path) -> Summary {
+    let mut req = request(
+        "pentagram",
+        LayoutSpec::cartesian(16, 16, 25.0),
+        0.5,
+        seed,
+        out,
+    );
+    req.backend = backend;
+    req.faults = faults
+        .iter()
+        .map(|f| f.parse::<Injection>().expect("fault"))
+        .collect();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(simulate(&req, Arc::new(AtomicBool::new(false)), |_, _| {}))
+        .expect("the run starts")
+}
+
+fn histogram_rows(dir: &Path) -> usize {
+    let h: ndarray::Array2<u32> =
+        ndarray_npy::read_npy(dir.join("histograms.npy")).expect("histograms");
+    h.nrows()
+}
+
+#[test]
+fn emulated_and_simulated_backends_record_identical_histograms() {
+    let a = tempfile::tempdir().expect("tempdir");
+    let b = tempfile::tempdir().expect("tempdir");
+    let sim = run(Backend::Sim, &[], 21, a.path());
+    let emu = run(Backend::Emulated, &[], 21, b.path());
+    assert_eq!(emu.status, RunStatus::Succeeded, "{:?}", emu.error);
+    assert_eq!(emu.backend, "emulated");
+    for f in ["patterns.npy", "histograms.npy"] {
+        assert_eq!(
+            std::fs::read(a.path().join(f)).expect("a"),
+            std::fs::read(b.path().join(f)).expect("b"),
+            "{f}"
+        );
+    }
+    assert_eq!(sim.slices.len(), emu.slices.len());
+    let safety = emu.safety.expect("make-safe");
+    assert!(safety.laser_disarmed && safety.dmd_parked, "{safety:?}");
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.path().join("spec.json")).expect("spec"))
+            .expect("json");
+    let backends: Vec<&str> = spec["devices"]
+        .as_array()
+        .expect("devices")
+        .iter()
+        .filter_map(|d| d["backend"].as_str())
+        .collect();
+    assert_eq!(backends.len(), 3, "{backends:?}");
+}
+
+/// (fault, device, operation, error kind): the run fails there, keeps what came before and
+/// makes the rig safe.
+const FAILING: [(&str, &str, &str, &str); 11] = [
+    ("usb-disconnect@20", "dmd", "load_frame", "disconnected"),
+    ("usb-timeout@10", "dmd", "load_frame", "timeout"),
+    ("usb-stall@10", "dmd", "load_frame", "device"),
+    ("serial-timeout@10", "pulser", "fire", "timeout"),
+    ("serial-garbled@10", "pulser", "fire", "protocol"),
+    ("serial-partial@10", "pulser", "fire", "protocol"),
+    ("pulser-error@10", "pulser", "fire", "device"),
+    ("serial-disconnect@10", "pulser", "fire", "disconnected"),
+    ("tbd-crc@20", "detector", "end_pattern", "protocol"),
+    ("tbd-drop@20", "detector", "end_pattern", "protocol"),
+    ("tbd-timeout@20", "detector", "end_pattern", "timeout"),
+];
+
+#[test]
+fn every_injected_fault_ends_the_run_safely_and_keeps_the_data() {
+    for (fault, device, operation, kind) in FAILING {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let s = run(Backend::Emulated, &[fault], 4, dir.path());
+        let at: usize = fault
+            .split('@')
+            .nth(1)
+            .and_then(|n| n.parse().ok())
+            .expect("pattern");
+        assert_eq!(s.status, RunStatus::Failed, "{fault}");
+        assert_eq!(
+            s.patterns_completed, at,
+            "{fault}: every pattern before the fault is kept"
+        );
+        assert_eq!(histogram_rows(dir.path()), at, "{fault}");
+        let e = s.error.as_ref().expect("error recorded");
+        assert_eq!(
+            (e.device.as_str(), e.operation.as_str(), e.kind.as_str()),
+            (device, operation, kind),
+            "{fault}: {e:?}"
+        );
+        assert_eq!(e.pattern, Some(at as u64), "{fault}");
+        let safety = s.safety.as_ref().expect("make-safe ran");
+        assert!(safety.at_unix_s > 0.0);
+        if fault.starts_with("serial-disconnect") {
+            // The pulser's port is gone: the disarm cannot be confirmed, and the report says so.
+            assert!(
+                !safety.laser_disarmed && !safety.errors.is_empty(),
+                "{fault}: {safety:?}"
+            );
+        } else {
+            assert!(safety.laser_disarmed, "{fault}: {safety:?}");
+        }
+        if fault.starts_with("usb-disconnect") {
+            assert!(!safety.dmd_parked, "a vanished DMD cannot be parked");
+        }
+        // The partial folder still reconstructs.
+        r3dcgi::run::reconstruct_folder(dir.path(), None, None).expect("reconstructs");
+    }
+}
+
+#[test]
+fn a_saturated_pattern_is_kept_flagged_and_left_out_of_the_image() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let s = run(Backend::Emulated, &["tbd-saturate@5"], 4, dir.path());
+    assert_eq!(s.status, RunStatus::Succeeded);
+    assert_eq!(s.patterns_completed, s.patterns);
+    let flags: ndarray::Array1<u8> =
+        ndarray_npy::read_npy(dir.path().join("saturated.npy")).expect("flags");
+    assert_eq!(flags.iter().map(|&f| usize::from(f)).sum::<usize>(), 1);
+    assert_eq!(flags[5], 1);
+    assert_eq!(s.slices[0].patterns_saturated, 1);
+}
+
+#[test]
+fn faults_need_the_emulated_backend() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut req = request(
+        "pentagram",
+        LayoutSpec::cartesian(16, 16, 25.0),
+        0.5,
+        1,
+        dir.path(),
+    );
+    req.faults = vec!["tbd-crc@1".parse().expect("fault")];
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let err = rt
+        .block_on(simulate(&req, Arc::new(AtomicBool::new(false)), |_, _| {}))
+        .expect_err("sim has no emulators");
+    assert!(err.to_string().contains("--backend emulated"), "{err}");
+}
