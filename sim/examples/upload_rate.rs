@@ -14,7 +14,10 @@ const USB2_BULK_BYTES_PER_S: f64 = 13.0 * 512.0 * 8000.0;
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
 async fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let frames: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(500);
+    let frames: usize = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(500);
     let board = EmulatedD4100::new(EmulatorOptions::default());
     let mut dmd = board.connect_driver(D4100Options::default()).await?;
     // Alternating random-looking frames over the 760 rows a 25 mm field uses.
@@ -40,8 +43,17 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     let secs = t.elapsed().as_secs_f64();
     let per_frame = bytes as f64 / frames as f64;
-    println!("frames {frames}, {:.1} frames/s against the emulator", frames as f64 / secs);
-    println!("upload per frame: {per_frame:.0} bulk bytes, {:.1} transfers (+7 control for the reset)", transfers as f64 / frames as f64);
-    println!("USB 2.0 bulk ceiling for that many bytes: {:.0} frames/s", USB2_BULK_BYTES_PER_S / per_frame);
+    println!(
+        "frames {frames}, {:.1} frames/s against the emulator",
+        frames as f64 / secs
+    );
+    println!(
+        "upload per frame: {per_frame:.0} bulk bytes, {:.1} transfers (+7 control for the reset)",
+        transfers as f64 / frames as f64
+    );
+    println!(
+        "USB 2.0 bulk ceiling for that many bytes: {:.0} frames/s",
+        USB2_BULK_BYTES_PER_S / per_frame
+    );
     Ok(())
 }
