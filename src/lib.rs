@@ -1,9 +1,11 @@
 //! r3dcgi: retina-like 3-D computational ghost imaging.
 //!
 //! The library holds the imaging core ([`imaging`]: layouts, patterns, reconstruction, truth,
-//! metrics), the acquisition engine ([`acquire`]) that drives a [`r3dcgi_drivers::Rig`], and the
-//! run folder ([`run`]); the binary `r3dcgi` is a thin CLI over it.
+//! metrics), the acquisition engine ([`acquire`]) that drives a [`r3dcgi_drivers::Rig`], the
+//! run folder ([`run`]) and the acquisition daemon ([`daemon`]); the binary `r3dcgi` is a thin
+//! CLI over it.
 pub mod acquire;
+pub mod daemon;
 pub mod error;
 pub mod imaging;
 pub mod ptu;

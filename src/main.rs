@@ -1,4 +1,4 @@
-//! `r3dcgi`: the command-line front end (layout, simulate, reconstruct).
+//! `r3dcgi`: the command-line front end (layout, simulate, reconstruct, serve).
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -71,6 +71,27 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Run the acquisition daemon (REST API) until SIGINT or SIGTERM.
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// TOML config file (see deploy/r3dcgi.toml); without one the daemon runs on the simulator.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Listen address (overrides `bind`; default 127.0.0.1:7878).
+    #[arg(long, value_name = "ADDR")]
+    bind: Option<std::net::SocketAddr>,
+    /// Data directory (overrides `data_dir`).
+    #[arg(long, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
+    /// Device backend (overrides `backend`).
+    #[arg(long, value_enum)]
+    backend: Option<BackendArg>,
+    /// Print the OpenAPI document to stdout and exit (this is how openapi.json is made).
+    #[arg(long)]
+    print_openapi: bool,
 }
 
 #[derive(Subcommand)]
@@ -331,8 +352,19 @@ fn print_layout_text(s: &r3dcgi::imaging::layout::LayoutSummary) {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // A daemon's log is its record, so `serve` logs at info without RUST_LOG; the one-shot
+    // commands stay quiet.
+    let default_level = if matches!(cli.command, Command::Serve(_)) {
+        tracing_subscriber::filter::LevelFilter::INFO
+    } else {
+        tracing_subscriber::filter::LevelFilter::ERROR
+    };
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::builder()
+                .with_default_directive(default_level.into())
+                .from_env_lossy(),
+        )
         .with_writer(std::io::stderr)
         .init();
     match cli.command {
@@ -484,6 +516,48 @@ fn main() -> ExitCode {
             }
             Err(e) => library_error(&e),
         },
+        Command::Serve(args) => serve(args),
+    }
+}
+
+fn serve(args: ServeArgs) -> ExitCode {
+    use r3dcgi::daemon::{self, BackendChoice, Config, Overrides};
+    if args.print_openapi {
+        use std::io::Write as _;
+        let _ = std::io::stdout()
+            .lock()
+            .write_all(daemon::api::openapi_json_string().as_bytes());
+        return ExitCode::SUCCESS;
+    }
+    let overrides = Overrides {
+        bind: args.bind,
+        data_dir: args.data_dir,
+        backend: args.backend.map(|b| match b {
+            BackendArg::Sim => BackendChoice::Sim,
+            BackendArg::Emulated => BackendChoice::Emulated,
+        }),
+    };
+    let env_token = std::env::var(daemon::config::TOKEN_ENV_VAR).ok();
+    let config = match Config::resolve(args.config.as_deref(), overrides, env_token) {
+        Ok(c) => c,
+        Err(e) => return usage_error(e),
+    };
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    match runtime.block_on(daemon::serve(config, daemon::shutdown_signal())) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
     }
 }
 

@@ -1,0 +1,421 @@
+//! REST v1: the router, its handlers and the OpenAPI description generated from them.
+//!
+//! Every handler carries a `#[utoipa::path]` so the served `/v1/openapi.json` (and the committed
+//! `openapi.json`, checked by a test) cannot drift from the code.
+
+use super::auth;
+use super::config::BackendChoice;
+use super::problem::{ApiError, Problem};
+use super::AppState;
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::http::{header, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Duration;
+use tower_http::trace::TraceLayer;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi, ToSchema};
+
+/// Longest a device discovery may take before `/v1/devices` answers without it (a wedged USB
+/// stack must not hang the API).
+pub const DISCOVERY_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// `GET /v1/health`: the process is up and serving.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    /// Always `ok` (a dead process answers nothing).
+    pub status: String,
+    /// The daemon's version.
+    pub version: String,
+    /// Seconds since the daemon started.
+    pub uptime_s: f64,
+}
+
+/// One readiness check.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Check {
+    /// Whether the check passed.
+    pub ok: bool,
+    /// What was checked and, on failure, why it failed.
+    pub detail: String,
+}
+
+/// The interlock as the daemon sees it.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Interlock {
+    /// Whether the laser may emit during a run.
+    pub emission_permitted: bool,
+    /// Where that comes from (`config`: `safety.emission_permitted`).
+    pub source: String,
+}
+
+/// `GET /v1/ready`: whether the daemon can take runs now.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Ready {
+    /// `storage` and `backend` both passed. The interlock is reported but does not make the
+    /// daemon unready: reads, and runs on a permitting interlock later, still work.
+    pub ready: bool,
+    /// The data directory is writable.
+    pub storage: Check,
+    /// The device backend is available.
+    pub backend: Check,
+    /// The interlock.
+    pub interlock: Interlock,
+}
+
+/// One device of the configured backend.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Device {
+    /// `dmd`, `pulser` or `detector`.
+    pub role: String,
+    /// `sim` or `emulated`.
+    pub backend: String,
+    /// What the device is.
+    pub model: String,
+    /// Its identity string.
+    pub identity: String,
+    /// `connected` or `disconnected`.
+    pub state: String,
+}
+
+/// A USB or serial device found on this machine (what `r3dcgi devices` lists).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct DiscoveredDevice {
+    /// `usb` or `serial`.
+    pub bus: String,
+    /// What r3dcgi would use it as (`dmd`, `serial-port`).
+    pub candidate: String,
+    /// USB bus/address or serial port path.
+    pub location: String,
+    /// USB vendor id, if known.
+    pub vid: Option<u16>,
+    /// USB product id, if known.
+    pub pid: Option<u16>,
+    /// USB serial number, if known.
+    pub serial_number: Option<String>,
+    /// Product or manufacturer strings, if known.
+    pub description: Option<String>,
+    /// Whether it could be opened now.
+    pub usable: bool,
+    /// Why it cannot be opened, if it cannot.
+    pub reason: Option<String>,
+}
+
+impl From<r3dcgi_drivers::discovery::FoundDevice> for DiscoveredDevice {
+    fn from(d: r3dcgi_drivers::discovery::FoundDevice) -> Self {
+        Self {
+            bus: d.bus.to_owned(),
+            candidate: d.candidate.to_owned(),
+            location: d.location,
+            vid: d.vid,
+            pid: d.pid,
+            serial_number: d.serial_number,
+            description: d.description,
+            usable: d.usable,
+            reason: d.reason,
+        }
+    }
+}
+
+/// `GET /v1/devices`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Devices {
+    /// The configured backend, `sim` or `emulated`.
+    pub backend: String,
+    /// The devices runs use.
+    pub devices: Vec<Device>,
+    /// Real hardware found on this machine, for setting up a rig (not used by runs yet).
+    pub discovered: Vec<DiscoveredDevice>,
+    /// Why discovery gave no answer, if it did not.
+    pub discovery_error: Option<String>,
+}
+
+/// The OpenAPI 3.1 description of REST v1.
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "r3dcgi acquisition daemon",
+        description = "REST v1 of `r3dcgi serve`. Errors are RFC 9457 `application/problem+json` with `type` = `urn:r3dcgi:problem:<name>`."
+    ),
+    paths(health, ready, devices, openapi_json),
+    components(schemas(
+        Health,
+        Ready,
+        Check,
+        Interlock,
+        Devices,
+        Device,
+        DiscoveredDevice,
+        Problem
+    )),
+    modifiers(&BearerSecurity),
+    security(("bearer" = [])),
+    tags((name = "service", description = "Liveness, readiness and the API description"),
+         (name = "devices", description = "The rig's devices"))
+)]
+pub struct ApiDoc;
+
+/// Adds the `bearer` security scheme the operations refer to.
+struct BearerSecurity;
+
+impl Modify for BearerSecurity {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// The OpenAPI document as pretty JSON with a final newline: what `r3dcgi serve
+/// --print-openapi` prints and the committed `openapi.json` holds.
+pub fn openapi_json_string() -> String {
+    let mut s = ApiDoc::openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|_| "{}".to_owned());
+    s.push('\n');
+    s
+}
+
+/// The whole HTTP surface. Layers, outermost first: tracing, the body-size limit (413 before
+/// anything reads a body), access control (before routing, so unknown paths are not revealed to
+/// clients without a token), then the routes with problem+json fallbacks for 404 and 405.
+pub fn router(state: AppState) -> Router {
+    let limit = state.config().max_body_bytes;
+    Router::new()
+        .route("/v1/health", get(health))
+        .route("/v1/ready", get(ready))
+        .route("/v1/devices", get(devices))
+        .route("/v1/openapi.json", get(openapi_json))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_auth,
+        ))
+        .layer(middleware::from_fn_with_state(state.clone(), body_limit))
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Refuses a declared body larger than the limit with a problem. Bodies without a length
+/// (chunked) are bounded by [`DefaultBodyLimit`] when an extractor reads them.
+async fn body_limit(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let limit = state.config().max_body_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return ApiError::PayloadTooLarge { limit }.into_response();
+    }
+    next.run(req).await
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::NotFound {
+        path: req.uri().path().to_owned(),
+    }
+}
+
+async fn method_not_allowed(req: Request) -> ApiError {
+    ApiError::MethodNotAllowed {
+        method: req.method().to_string(),
+        path: req.uri().path().to_owned(),
+    }
+}
+
+/// Liveness: answers while the process runs.
+#[utoipa::path(
+    get,
+    path = "/v1/health",
+    tag = "service",
+    security(()),
+    responses((status = 200, description = "The process is alive", body = Health))
+)]
+pub async fn health(State(state): State<AppState>) -> Json<Health> {
+    Json(Health {
+        status: "ok".to_owned(),
+        version: env!("CARGO_PKG_VERSION").to_owned(),
+        uptime_s: state.uptime_s(),
+    })
+}
+
+/// Readiness: storage writable and backend available; reports the interlock.
+#[utoipa::path(
+    get,
+    path = "/v1/ready",
+    tag = "service",
+    responses(
+        (status = 200, description = "Ready to take runs", body = Ready),
+        (status = 503, description = "Not ready; the failing check says why", body = Ready),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn ready(State(state): State<AppState>) -> Response {
+    let config = state.config();
+    let dir = config.data_dir.clone();
+    let storage = match tokio::task::spawn_blocking(move || storage_check(&dir)).await {
+        Ok(c) => c,
+        Err(e) => Check {
+            ok: false,
+            detail: format!("storage check failed: {e}"),
+        },
+    };
+    let backend = Check {
+        ok: true,
+        detail: match config.backend {
+            BackendChoice::Sim => "simulated devices (always available)".to_owned(),
+            BackendChoice::Emulated => {
+                "real drivers against emulators (started per run)".to_owned()
+            }
+        },
+    };
+    let body = Ready {
+        ready: storage.ok && backend.ok,
+        storage,
+        backend,
+        interlock: Interlock {
+            emission_permitted: config.safety.emission_permitted,
+            source: "config".to_owned(),
+        },
+    };
+    let status = if body.ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(body)).into_response()
+}
+
+/// Creates the data directory if needed and writes and removes a probe file in it.
+fn storage_check(dir: &Path) -> Check {
+    let probe = dir.join(".r3dcgi-ready-probe");
+    let result = std::fs::create_dir_all(dir)
+        .and_then(|()| std::fs::write(&probe, b"ok"))
+        .and_then(|()| std::fs::remove_file(&probe));
+    match result {
+        Ok(()) => Check {
+            ok: true,
+            detail: format!("{} is writable", dir.display()),
+        },
+        Err(e) => Check {
+            ok: false,
+            detail: format!("{} is not writable: {e}", dir.display()),
+        },
+    }
+}
+
+fn backend_devices(backend: BackendChoice) -> Vec<Device> {
+    let (kind, items): (&str, [(&str, &str, &str); 3]) = match backend {
+        BackendChoice::Sim => (
+            "sim",
+            [
+                (
+                    "dmd",
+                    "simulated DLP7000 (1024 x 768, 13.68 um)",
+                    "sim-dmd-0",
+                ),
+                (
+                    "pulser",
+                    "simulated pulse generator and 1550 nm pulsed laser",
+                    "sim-pulser-0",
+                ),
+                (
+                    "detector",
+                    "simulated time-resolved bucket detector",
+                    "sim-tbd-0",
+                ),
+            ],
+        ),
+        BackendChoice::Emulated => (
+            "emulated",
+            [
+                (
+                    "dmd",
+                    "DLP Discovery 4100 driver on a USB emulator",
+                    "emulated-d4100",
+                ),
+                (
+                    "pulser",
+                    "BNC 575 driver on a pseudo-terminal emulator",
+                    "emulated-bnc575",
+                ),
+                (
+                    "detector",
+                    "TBD driver on a pseudo-terminal emulator",
+                    "emulated-tbd",
+                ),
+            ],
+        ),
+    };
+    items
+        .into_iter()
+        .map(|(role, model, identity)| Device {
+            role: role.to_owned(),
+            backend: kind.to_owned(),
+            model: model.to_owned(),
+            identity: identity.to_owned(),
+            state: "connected".to_owned(),
+        })
+        .collect()
+}
+
+/// The backend's devices, and the real hardware found on this machine.
+#[utoipa::path(
+    get,
+    path = "/v1/devices",
+    tag = "devices",
+    responses(
+        (status = 200, description = "Devices", body = Devices),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn devices(State(state): State<AppState>) -> Json<Devices> {
+    let backend = state.config().backend;
+    let found = tokio::time::timeout(
+        DISCOVERY_TIMEOUT,
+        tokio::task::spawn_blocking(r3dcgi_drivers::discovery::list_devices),
+    )
+    .await;
+    let (discovered, discovery_error) = match found {
+        Ok(Ok(list)) => (list.into_iter().map(Into::into).collect(), None),
+        Ok(Err(e)) => (Vec::new(), Some(format!("discovery failed: {e}"))),
+        Err(_) => (
+            Vec::new(),
+            Some(format!(
+                "discovery took longer than {} s",
+                DISCOVERY_TIMEOUT.as_secs()
+            )),
+        ),
+    };
+    Json(Devices {
+        backend: backend.as_str().to_owned(),
+        devices: backend_devices(backend),
+        discovered,
+        discovery_error,
+    })
+}
+
+/// This document.
+#[utoipa::path(
+    get,
+    path = "/v1/openapi.json",
+    tag = "service",
+    security(()),
+    responses((status = 200, description = "The OpenAPI 3.1 description of this API", content_type = "application/json"))
+)]
+pub async fn openapi_json() -> Response {
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        openapi_json_string(),
+    )
+        .into_response()
+}
