@@ -86,9 +86,13 @@ struct ServeArgs {
     /// Data directory (overrides `data_dir`).
     #[arg(long, value_name = "DIR")]
     data_dir: Option<PathBuf>,
-    /// Device backend (overrides `backend`).
+    /// Device backend for every device (overrides `backend`).
     #[arg(long, value_enum)]
     backend: Option<BackendArg>,
+    /// Simulated devices as fast as the CPU allows, or taking the real devices' time (overrides
+    /// `sim_timing`).
+    #[arg(long, value_enum)]
+    sim_timing: Option<TimingArg>,
     /// Print the OpenAPI document to stdout and exit (this is how openapi.json is made).
     #[arg(long)]
     print_openapi: bool,
@@ -535,6 +539,10 @@ fn serve(args: ServeArgs) -> ExitCode {
         backend: args.backend.map(|b| match b {
             BackendArg::Sim => BackendChoice::Sim,
             BackendArg::Emulated => BackendChoice::Emulated,
+        }),
+        sim_timing: args.sim_timing.map(|t| match t {
+            TimingArg::Fast => r3dcgi_sim::SimTiming::Fast,
+            TimingArg::Realistic => r3dcgi_sim::SimTiming::Realistic,
         }),
     };
     let env_token = std::env::var(daemon::config::TOKEN_ENV_VAR).ok();

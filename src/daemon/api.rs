@@ -276,6 +276,7 @@ pub async fn ready(State(state): State<AppState>) -> Response {
             BackendChoice::Emulated => {
                 "real drivers against emulators (started per run)".to_owned()
             }
+            BackendChoice::Hardware => "real devices".to_owned(),
         },
     };
     let body = Ready {
@@ -283,7 +284,7 @@ pub async fn ready(State(state): State<AppState>) -> Response {
         storage,
         backend,
         interlock: Interlock {
-            emission_permitted: config.safety.emission_permitted,
+            emission_permitted: config.safety.emission_permitted_for(config.backend),
             source: "config".to_owned(),
         },
     };
@@ -335,7 +336,7 @@ fn backend_devices(backend: BackendChoice) -> Vec<Device> {
                 ),
             ],
         ),
-        BackendChoice::Emulated => (
+        BackendChoice::Emulated | BackendChoice::Hardware => (
             "emulated",
             [
                 (

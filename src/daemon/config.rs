@@ -6,6 +6,7 @@
 //! (for a laser limit, a silent default would be a safety problem).
 
 use r3dcgi_drivers::serial::SerialSelector;
+use r3dcgi_sim::SimTiming;
 use serde::Deserialize;
 use std::fmt;
 use std::net::SocketAddr;
@@ -83,6 +84,8 @@ pub enum BackendChoice {
     Sim,
     /// The real drivers against byte-level emulators of the D4100, the BNC 575 and the TBD.
     Emulated,
+    /// The real drivers on the real devices named in `[devices]`.
+    Hardware,
 }
 
 impl BackendChoice {
@@ -91,6 +94,7 @@ impl BackendChoice {
         match self {
             BackendChoice::Sim => "sim",
             BackendChoice::Emulated => "emulated",
+            BackendChoice::Hardware => "hardware",
         }
     }
 }
@@ -166,20 +170,25 @@ pub struct AuthConfig {
     pub open_reads: bool,
 }
 
-/// The interlock as far as the config knows it.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+/// The interlock: emission happens only while a run is active and both of these permit it.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
-    /// Whether the laser may emit at all. The simulated and emulated backends have no laser, so
-    /// the default is `true`; on a real rig it stands for the interlock input until one is wired.
-    pub emission_permitted: bool,
+    /// Whether the laser may emit at all. Unset, it is `true` on the `sim` and `emulated`
+    /// backends (they have no laser) and `false` on `hardware`, so a real rig emits only after
+    /// someone wrote `emission_permitted = true`.
+    pub emission_permitted: Option<bool>,
+    /// A file that stands for an interlock input, e.g. a GPIO's sysfs `value`: emission is
+    /// permitted only while it reads `1`. Read before a run starts and between patterns; a
+    /// missing or unreadable file forbids emission.
+    pub interlock_input: Option<PathBuf>,
 }
 
-impl Default for SafetyConfig {
-    fn default() -> Self {
-        Self {
-            emission_permitted: true,
-        }
+impl SafetyConfig {
+    /// The config flag, with the backend's default when it is not set.
+    pub fn emission_permitted_for(&self, backend: BackendChoice) -> bool {
+        self.emission_permitted
+            .unwrap_or(!matches!(backend, BackendChoice::Hardware))
     }
 }
 
@@ -193,9 +202,12 @@ impl Default for SafetyConfig {
 pub struct DeviceSelector {
     /// `usb:0451:af33`, `usb:0403:6001:A1B2C3` or `/dev/ttyUSB0`.
     pub selector: String,
-    /// Serial line speed, for `serial:` selectors.
+    /// Serial line speed (serial devices; default: the model's factory setting).
     #[serde(default)]
     pub baud: Option<u32>,
+    /// The pulse generator's command set: `bnc575` (default) or `dg645`. Pulser only.
+    #[serde(default)]
+    pub model: Option<String>,
 }
 
 /// Real-device selectors per role.
@@ -230,8 +242,10 @@ pub struct Config {
     pub auth: AuthConfig,
     /// Interlock.
     pub safety: SafetyConfig,
-    /// Real-device selectors.
+    /// Real-device selectors (the `hardware` backend).
     pub devices: DevicesConfig,
+    /// Whether simulated devices run as fast as the CPU allows or take the real devices' time.
+    pub sim_timing: SimTiming,
 }
 
 impl Default for Config {
@@ -246,6 +260,7 @@ impl Default for Config {
             auth: AuthConfig::default(),
             safety: SafetyConfig::default(),
             devices: DevicesConfig::default(),
+            sim_timing: SimTiming::Fast,
         }
     }
 }
@@ -259,6 +274,8 @@ pub struct Overrides {
     pub data_dir: Option<PathBuf>,
     /// `--backend`.
     pub backend: Option<BackendChoice>,
+    /// `--sim-timing`.
+    pub sim_timing: Option<SimTiming>,
 }
 
 impl Config {
@@ -311,6 +328,9 @@ impl Config {
         }
         if let Some(b) = overrides.backend {
             self.backend = b;
+        }
+        if let Some(t) = overrides.sim_timing {
+            self.sim_timing = t;
         }
     }
 
@@ -365,6 +385,28 @@ impl Config {
                 ));
             }
         }
+        if self.backend == BackendChoice::Hardware {
+            for (role, sel) in [
+                ("dmd", &self.devices.dmd),
+                ("pulser", &self.devices.pulser),
+                ("detector", &self.devices.detector),
+            ] {
+                if sel.is_none() {
+                    return Err(ConfigError::invalid(
+                        format!("devices.{role}"),
+                        "the hardware backend needs a selector for every device",
+                    ));
+                }
+            }
+        }
+        if let Some(p) = &self.safety.interlock_input {
+            if p.as_os_str().is_empty() {
+                return Err(ConfigError::invalid(
+                    "safety.interlock_input",
+                    "must not be empty",
+                ));
+            }
+        }
         for (role, sel) in [
             ("dmd", &self.devices.dmd),
             ("pulser", &self.devices.pulser),
@@ -400,6 +442,20 @@ fn validate_selector(field: &str, sel: &DeviceSelector) -> Result<(), ConfigErro
             format!("{field}.selector"),
             "the D4100 is on USB: expected usb:VID:PID or usb:VID:PID:SERIAL",
         ));
+    }
+    if let Some(model) = &sel.model {
+        if field != "devices.pulser" {
+            return Err(ConfigError::invalid(
+                format!("{field}.model"),
+                "only the pulser has a model (bnc575 or dg645)",
+            ));
+        }
+        if !matches!(model.as_str(), "bnc575" | "dg645") {
+            return Err(ConfigError::invalid(
+                format!("{field}.model"),
+                format!("expected bnc575 or dg645, not `{model}`"),
+            ));
+        }
     }
     if sel.baud == Some(0) {
         return Err(ConfigError::invalid(
