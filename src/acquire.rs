@@ -1,8 +1,11 @@
 //! The acquisition engine: drives one [`Rig`] through a pattern sequence.
 //!
-//! Per pattern: upload the frame, switch the mirrors, open the detector, fire the burst, read the
-//! histogram. Every step has a deadline and a timeout names the device and the operation; on any
-//! failure, cancel or the end of the run the rig is made safe (laser disarmed, DMD parked), and
+//! Per pattern: switch the mirrors to the frame uploaded before, open the detector, fire the
+//! burst and read the histogram — while the next frame is already uploading, since the DMD's
+//! memory can be rewritten while its mirrors hold the current pattern. Patterns are generated one
+//! at a time, as needed. Every step has a deadline and a timeout names the device and the
+//! operation; a [`RunControl`] aborts a step in flight (cancel, safety stop, shutdown). On any
+//! failure, stop or the end of the run the rig is made safe (laser disarmed, DMD parked), and
 //! everything measured up to then is kept.
 
 use crate::imaging::layout::Layout;
@@ -12,9 +15,98 @@ use r3dcgi_drivers::{
 };
 use serde::Serialize;
 use std::future::Future;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
+use tokio::sync::Notify;
+
+/// Why a run is being stopped from outside.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopReason {
+    /// A client cancelled the run.
+    Cancel,
+    /// Someone asked to make the rig safe now; the run fails.
+    SafetyStop,
+    /// The process is shutting down (signal); the run is interrupted.
+    Shutdown,
+    /// The interlock withdrew permission to emit; the run fails.
+    Interlock,
+}
+
+impl StopReason {
+    fn code(self) -> u8 {
+        match self {
+            StopReason::Cancel => 1,
+            StopReason::SafetyStop => 2,
+            StopReason::Shutdown => 3,
+            StopReason::Interlock => 4,
+        }
+    }
+
+    fn from_code(c: u8) -> Option<Self> {
+        match c {
+            1 => Some(StopReason::Cancel),
+            2 => Some(StopReason::SafetyStop),
+            3 => Some(StopReason::Shutdown),
+            4 => Some(StopReason::Interlock),
+            _ => None,
+        }
+    }
+}
+
+/// Shared between a run and whoever may stop it. The first reason given wins, so a shutdown
+/// during a safety stop still reports the safety stop.
+#[derive(Debug, Default)]
+pub struct RunControl {
+    reason: AtomicU8,
+    wake: Notify,
+}
+
+impl RunControl {
+    /// A control with no stop requested.
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self::default())
+    }
+
+    /// Asks the run to stop, aborting the device step in flight.
+    pub fn stop(&self, reason: StopReason) {
+        let _ = self
+            .reason
+            .compare_exchange(0, reason.code(), Ordering::SeqCst, Ordering::SeqCst);
+        self.wake.notify_waiters();
+    }
+
+    /// The stop asked for, if any.
+    pub fn reason(&self) -> Option<StopReason> {
+        StopReason::from_code(self.reason.load(Ordering::SeqCst))
+    }
+
+    /// Completes once a stop has been asked for.
+    async fn stopped(&self) {
+        loop {
+            let notified = self.wake.notified();
+            if self.reason().is_some() {
+                return;
+            }
+            notified.await;
+        }
+    }
+}
+
+/// Receives every pattern as soon as its histogram is read (the daemon stores it there). An
+/// error fails the run: a histogram that cannot be stored must not be counted as measured.
+pub trait PatternSink: Send {
+    /// Pattern `m` with its bits (bit-packed cells) and histogram.
+    fn pattern(&mut self, m: usize, bits: &[u64], histogram: &Histogram) -> Result<(), RunError>;
+}
+
+impl<F: FnMut(usize, &Histogram) + Send> PatternSink for F {
+    fn pattern(&mut self, m: usize, _bits: &[u64], histogram: &Histogram) -> Result<(), RunError> {
+        self(m, histogram);
+        Ok(())
+    }
+}
 
 /// How a run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -24,8 +116,10 @@ pub enum RunStatus {
     Succeeded,
     /// A device failed; the patterns before the failure are kept.
     Failed,
-    /// Stopped from outside (signal, cancel); the patterns before the stop are kept.
+    /// Stopped from outside by a signal or a shutdown; the patterns before the stop are kept.
     Interrupted,
+    /// Cancelled by a client; the patterns before the cancel are kept.
+    Cancelled,
 }
 
 /// The device and operation a run failed in.
@@ -87,7 +181,9 @@ pub struct Deadlines {
 }
 
 impl Deadlines {
-    /// Generous margins over the hardware's nominal times.
+    /// Generous margins over the hardware's nominal times: a frame is ~98 kB over USB 2.0 (about
+    /// 5 ms, seconds when the host is loaded), a burst lasts `pulses x period`, and a histogram
+    /// read-out needs the burst plus a serial round trip.
     pub fn for_plan(plan: &AcquisitionPlan) -> Self {
         let burst = plan.pulser.period_s * f64::from(plan.pulser.pulses_per_trigger);
         Self {
@@ -100,15 +196,36 @@ impl Deadlines {
     }
 }
 
+/// Why a step did not complete.
+enum StepError {
+    /// The device failed or missed its deadline.
+    Device(RunError),
+    /// A stop was asked for while the step was in flight.
+    Stopped,
+}
+
+impl From<RunError> for StepError {
+    fn from(e: RunError) -> Self {
+        StepError::Device(e)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 async fn step<T, E: std::fmt::Display>(
+    control: &RunControl,
     device: DeviceRole,
     operation: &str,
     deadline: Duration,
     pattern: Option<u64>,
     kind_of: impl Fn(&E) -> ErrorKind,
     fut: impl Future<Output = Result<T, E>>,
-) -> Result<T, RunError> {
-    match tokio::time::timeout(deadline, fut).await {
+) -> Result<T, StepError> {
+    let outcome = tokio::select! {
+        biased;
+        () = control.stopped() => return Err(StepError::Stopped),
+        r = tokio::time::timeout(deadline, fut) => r,
+    };
+    let result = match outcome {
         Ok(Ok(v)) => Ok(v),
         Ok(Err(e)) => Err(RunError {
             device: device.as_str().into(),
@@ -127,35 +244,89 @@ async fn step<T, E: std::fmt::Display>(
             ),
             pattern,
         }),
-    }
+    };
+    result.map_err(StepError::Device)
 }
 
 /// Runs `plan` on `rig` over `layout`. `stop` is polled between patterns; `on_pattern` sees each
-/// histogram as soon as it is received (the caller may persist it there).
+/// histogram as soon as it is received.
 pub async fn acquire(
     rig: &mut Rig,
     layout: &Layout,
     plan: &AcquisitionPlan,
     stop: Arc<AtomicBool>,
-    mut on_pattern: impl FnMut(usize, &Histogram),
+    on_pattern: impl FnMut(usize, &Histogram) + Send,
+) -> AcquisitionOutcome {
+    let control = RunControl::new();
+    let watcher = {
+        let control = control.clone();
+        tokio::spawn(async move {
+            // Polling keeps the old flag interface; 5 ms is far below any pattern's duration
+            // that matters to a person pressing Ctrl-C.
+            while !stop.load(Ordering::Relaxed) {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            control.stop(StopReason::Shutdown);
+        })
+    };
+    let mut sink = on_pattern;
+    let outcome = acquire_with(rig, layout, plan, &control, &mut sink, &|| Ok(())).await;
+    watcher.abort();
+    outcome
+}
+
+/// Runs `plan` on `rig` over `layout` under `control`. Every histogram goes to `sink`, and a
+/// pattern counts as completed only once the sink took it. `permit` is asked before the laser is
+/// armed and before each pattern (the interlock); a refusal fails the run.
+pub async fn acquire_with(
+    rig: &mut Rig,
+    layout: &Layout,
+    plan: &AcquisitionPlan,
+    control: &RunControl,
+    sink: &mut dyn PatternSink,
+    permit: &(dyn Fn() -> Result<(), String> + Sync),
 ) -> AcquisitionOutcome {
     let mut patterns = PatternSet::new(layout.len());
-    let mut histograms = Vec::with_capacity(plan.patterns);
+    let mut histograms = Vec::with_capacity(plan.patterns.min(1 << 20));
     let result = run_patterns(
         rig,
         layout,
         plan,
-        &stop,
+        control,
         &mut patterns,
         &mut histograms,
-        &mut on_pattern,
+        sink,
+        permit,
     )
     .await;
     let safety = rig.make_safe().await;
     let (status, error) = match result {
-        Ok(()) if histograms.len() == plan.patterns => (RunStatus::Succeeded, None),
-        Ok(()) => (RunStatus::Interrupted, None),
-        Err(e) => (RunStatus::Failed, Some(e)),
+        Ok(()) => (RunStatus::Succeeded, None),
+        Err(StepError::Device(e)) => (RunStatus::Failed, Some(e)),
+        Err(StepError::Stopped) => match control.reason() {
+            Some(StopReason::Cancel) => (RunStatus::Cancelled, None),
+            Some(StopReason::SafetyStop) => (
+                RunStatus::Failed,
+                Some(RunError {
+                    device: "engine".into(),
+                    operation: "safety-stop".into(),
+                    kind: "safety-stop".into(),
+                    message: "stopped by a safety stop request: laser disarmed, DMD parked".into(),
+                    pattern: Some(histograms.len() as u64),
+                }),
+            ),
+            Some(StopReason::Interlock) => (
+                RunStatus::Failed,
+                Some(RunError {
+                    device: "interlock".into(),
+                    operation: "permit".into(),
+                    kind: "interlock".into(),
+                    message: "the interlock withdrew permission to emit".into(),
+                    pattern: Some(histograms.len() as u64),
+                }),
+            ),
+            Some(StopReason::Shutdown) | None => (RunStatus::Interrupted, None),
+        },
     };
     AcquisitionOutcome {
         status,
@@ -166,107 +337,169 @@ pub async fn acquire(
     }
 }
 
+fn interlock_error(message: String, pattern: Option<u64>) -> RunError {
+    RunError {
+        device: "interlock".into(),
+        operation: "permit".into(),
+        kind: "interlock".into(),
+        message,
+        pattern,
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 async fn run_patterns(
     rig: &mut Rig,
     layout: &Layout,
     plan: &AcquisitionPlan,
-    stop: &AtomicBool,
+    control: &RunControl,
     patterns: &mut PatternSet,
     histograms: &mut Vec<Histogram>,
-    on_pattern: &mut impl FnMut(usize, &Histogram),
-) -> Result<(), RunError> {
+    sink: &mut dyn PatternSink,
+    permit: &(dyn Fn() -> Result<(), String> + Sync),
+) -> Result<(), StepError> {
     let d = Deadlines::for_plan(plan);
+    let Rig {
+        dmd,
+        pulser,
+        detector,
+    } = rig;
+    let pe = |e: &r3dcgi_drivers::PulserError| e.kind();
+    let de = |e: &r3dcgi_drivers::DetectorError| e.kind();
+    let me = |e: &r3dcgi_drivers::DmdError| e.kind();
     // Start from a known safe state: no emission before the run is set up.
     step(
+        control,
         DeviceRole::Pulser,
         "disarm",
         d.setup,
         None,
-        |e: &r3dcgi_drivers::PulserError| e.kind(),
-        rig.pulser.disarm(),
+        pe,
+        pulser.disarm(),
     )
     .await?;
     step(
+        control,
         DeviceRole::Detector,
         "configure",
         d.setup,
         None,
-        |e: &r3dcgi_drivers::DetectorError| e.kind(),
-        rig.detector.configure(&plan.bins),
+        de,
+        detector.configure(&plan.bins),
     )
     .await?;
     step(
+        control,
         DeviceRole::Pulser,
         "configure",
         d.setup,
         None,
-        |e: &r3dcgi_drivers::PulserError| e.kind(),
-        rig.pulser.configure(&plan.pulser),
+        pe,
+        pulser.configure(&plan.pulser),
     )
     .await?;
+    if plan.patterns == 0 {
+        return Ok(());
+    }
+    let words = layout.len().div_ceil(64);
+    let mut bits = vec![0u64; words];
+    let mut next_bits = vec![0u64; words];
+    let mut frame = DmdFrame::dark();
+    bernoulli_pattern(plan.seed, 0, layout.len(), &mut bits);
+    render_frame(layout, &bits, &mut frame);
     step(
+        control,
+        DeviceRole::Dmd,
+        "load_frame",
+        d.load_frame,
+        Some(0),
+        me,
+        dmd.load_frame(&frame),
+    )
+    .await?;
+    permit().map_err(|m| interlock_error(m, Some(0)))?;
+    step(
+        control,
         DeviceRole::Pulser,
         "arm",
         d.setup,
         None,
-        |e: &r3dcgi_drivers::PulserError| e.kind(),
-        rig.pulser.arm(),
+        pe,
+        pulser.arm(),
     )
     .await?;
-    let mut frame = DmdFrame::dark();
-    let mut bits = vec![0u64; layout.len().div_ceil(64)];
     for m in 0..plan.patterns {
-        if stop.load(Ordering::Relaxed) {
-            return Ok(());
+        if control.reason().is_some() {
+            return Err(StepError::Stopped);
         }
         let idx = Some(m as u64);
-        bernoulli_pattern(plan.seed, m as u64, layout.len(), &mut bits);
-        render_frame(layout, &bits, &mut frame);
+        permit().map_err(|msg| interlock_error(msg, idx))?;
         step(
-            DeviceRole::Dmd,
-            "load_frame",
-            d.load_frame,
-            idx,
-            |e: &r3dcgi_drivers::DmdError| e.kind(),
-            rig.dmd.load_frame(&frame),
-        )
-        .await?;
-        step(
+            control,
             DeviceRole::Dmd,
             "show_loaded",
             d.show,
             idx,
-            |e: &r3dcgi_drivers::DmdError| e.kind(),
-            rig.dmd.show_loaded(),
+            me,
+            dmd.show_loaded(),
         )
         .await?;
         step(
+            control,
             DeviceRole::Detector,
             "begin_pattern",
             d.detector,
             idx,
-            |e: &r3dcgi_drivers::DetectorError| e.kind(),
-            rig.detector.begin_pattern(m as u64),
+            de,
+            detector.begin_pattern(m as u64),
         )
         .await?;
-        step(
-            DeviceRole::Pulser,
-            "fire",
-            d.fire,
-            idx,
-            |e: &r3dcgi_drivers::PulserError| e.kind(),
-            rig.pulser.fire(),
-        )
-        .await?;
-        let h = step(
-            DeviceRole::Detector,
-            "end_pattern",
-            d.detector,
-            idx,
-            |e: &r3dcgi_drivers::DetectorError| e.kind(),
-            rig.detector.end_pattern(m as u64),
-        )
-        .await?;
+        let has_next = m + 1 < plan.patterns;
+        if has_next {
+            bernoulli_pattern(plan.seed, m as u64 + 1, layout.len(), &mut next_bits);
+            render_frame(layout, &next_bits, &mut frame);
+        }
+        // The burst and read-out of pattern m overlap the upload of pattern m + 1.
+        let measure = async {
+            step(
+                control,
+                DeviceRole::Pulser,
+                "fire",
+                d.fire,
+                idx,
+                pe,
+                pulser.fire(),
+            )
+            .await?;
+            step(
+                control,
+                DeviceRole::Detector,
+                "end_pattern",
+                d.detector,
+                idx,
+                de,
+                detector.end_pattern(m as u64),
+            )
+            .await
+        };
+        let upload = async {
+            if has_next {
+                step(
+                    control,
+                    DeviceRole::Dmd,
+                    "load_frame",
+                    d.load_frame,
+                    Some(m as u64 + 1),
+                    me,
+                    dmd.load_frame(&frame),
+                )
+                .await
+            } else {
+                Ok(())
+            }
+        };
+        let (measured, uploaded) = tokio::join!(measure, upload);
+        let h = measured?;
         if h.counts.len() != plan.bins.bins as usize {
             return Err(RunError {
                 device: "detector".into(),
@@ -278,11 +511,15 @@ async fn run_patterns(
                     plan.bins.bins
                 ),
                 pattern: idx,
-            });
+            }
+            .into());
         }
-        on_pattern(m, &h);
+        // What was measured is kept even when the next upload failed.
+        sink.pattern(m, &bits, &h)?;
         patterns.push_words(&bits);
         histograms.push(h);
+        uploaded?;
+        std::mem::swap(&mut bits, &mut next_bits);
     }
     Ok(())
 }

@@ -11,5 +11,6 @@ pub mod imaging;
 pub mod ptu;
 pub mod render;
 pub mod run;
+pub mod storage;
 
 pub use error::{Error, Result};

@@ -271,6 +271,9 @@ struct SimulateArgs {
     /// Laser pulses per pattern.
     #[arg(long, default_value_t = 1)]
     pulses_per_pattern: u32,
+    /// Pulse repetition rate inside a pattern's burst, Hz.
+    #[arg(long, default_value_t = r3dcgi::run::DEFAULT_REPETITION_RATE_HZ)]
+    repetition_rate_hz: f64,
     /// Histogram bin width, ps.
     #[arg(long, default_value_t = DEFAULT_BIN_WIDTH_S * 1e12)]
     bin_width_ps: f64,
@@ -608,6 +611,7 @@ fn simulate(args: SimulateArgs) -> ExitCode {
         seed: args.seed,
         method: args.method.into(),
         pulses_per_pattern: args.pulses_per_pattern,
+        repetition_rate_hz: args.repetition_rate_hz,
         bins: BinSettings {
             bin_width_s: args.bin_width_ps * 1e-12,
             bins: args.bins,

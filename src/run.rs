@@ -5,7 +5,7 @@
 //! `slice_<k>.npy`, `slice_<k>_logpolar.npy` (retina layouts), `slice_<k>.png`, `cells_<k>.npy`,
 //! `truth_cells_<k>.npy` (the truth on the cells, what the metrics compare with), `truth_<k>.npy`, then `depth.npy`, `depth.png` and `summary.json`.
 
-use crate::acquire::{acquire, AcquisitionPlan, RunError, RunStatus};
+use crate::acquire::{acquire, AcquisitionOutcome, AcquisitionPlan, RunError, RunStatus};
 use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec, LayoutSummary};
 use crate::imaging::metrics::{image_metrics, redundancy};
@@ -14,7 +14,8 @@ use crate::imaging::recon::{reconstruct, HistogramSet, Method, ReconSettings, Sl
 use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
 use crate::render;
 use ndarray::Array2;
-use r3dcgi_drivers::{BinSettings, MirrorSet, PulserSettings, SafetyReport, TriggerSource};
+use r3dcgi_drivers::{BinSettings, MirrorSet, PulserSettings, Rig, SafetyReport, TriggerSource};
+use r3dcgi_sim::emulated::EmulatedRig;
 use r3dcgi_sim::faults::{FaultPlan, Injection};
 use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
 use serde::{Deserialize, Serialize};
@@ -31,6 +32,11 @@ pub const DEFAULT_BINS: u32 = 1024;
 pub const DEFAULT_PERIOD_S: f64 = 1e-4;
 /// Default side of the Cartesian slice images.
 pub const DEFAULT_IMAGE_SIZE: usize = 64;
+/// Default pulse repetition rate inside a burst (10 kHz).
+pub const DEFAULT_REPETITION_RATE_HZ: f64 = 1.0 / DEFAULT_PERIOD_S;
+/// Fastest repetition rate any pulser here can be asked for (the BNC 575's 10 ns period is far
+/// beyond any laser it fires in this rig; 10 MHz keeps bursts longer than a histogram window).
+pub const MAX_REPETITION_RATE_HZ: f64 = 1e7;
 /// Most slices a run reports.
 pub const MAX_SLICES: usize = 16;
 /// Most patterns a run may ask for: the histograms alone would fill memory beyond this.
@@ -97,6 +103,10 @@ pub struct RunSpec {
     /// Faults injected into the emulators (`FAULT@PATTERN`).
     #[serde(default)]
     pub injected_faults: Vec<String>,
+    /// For runs made by `r3dcgi serve`: the run id, the request as posted and a snapshot of the
+    /// daemon's config (tokens left out).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub daemon: Option<serde_json::Value>,
 }
 
 fn external_backend() -> String {
@@ -136,6 +146,8 @@ pub struct SimulateRequest {
     pub method: Method,
     /// Laser pulses per pattern.
     pub pulses_per_pattern: u32,
+    /// Pulse repetition rate inside a pattern's burst, Hz.
+    pub repetition_rate_hz: f64,
     /// Histogram time axis.
     pub bins: BinSettings,
     /// Side of the slice images.
@@ -267,6 +279,18 @@ fn validate_request(req: &SimulateRequest, cells: usize) -> Result<usize> {
     if req.pulses_per_pattern == 0 {
         return Err(Error::invalid("pulses_per_pattern", "must be at least 1"));
     }
+    if !(req.repetition_rate_hz.is_finite()
+        && req.repetition_rate_hz > 0.0
+        && req.repetition_rate_hz <= MAX_REPETITION_RATE_HZ)
+    {
+        return Err(Error::invalid(
+            "repetition_rate_hz",
+            format!(
+                "must be a positive number up to {MAX_REPETITION_RATE_HZ} Hz, got {}",
+                req.repetition_rate_hz
+            ),
+        ));
+    }
     if !(8..=1024).contains(&req.image_size) {
         return Err(Error::invalid(
             "image_size",
@@ -285,50 +309,34 @@ pub fn noise_seed(seed: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03
 }
 
-/// Simulates a whole run on the physics simulator and writes the run folder.
-/// `progress(done, total)` is called after each pattern; setting `stop` ends the run early with
-/// status `interrupted`, keeping what was measured.
-pub async fn simulate(
-    req: &SimulateRequest,
-    stop: Arc<AtomicBool>,
-    progress: impl FnMut(usize, usize),
-) -> Result<Summary> {
-    let t_start = Instant::now();
-    let scene = Scene::load(&req.scene)?;
+/// A run made ready to acquire: validated, resolved, with the spec it will be recorded under.
+#[derive(Debug)]
+pub struct PreparedRun {
+    /// What `spec.json` will hold (the device descriptions are added once the rig is open).
+    pub spec: RunSpec,
+    /// The built layout.
+    pub layout: Layout,
+    /// The scene (simulated backends) or the instrument description (hardware).
+    pub scene: Scene,
+    /// What the engine acquires.
+    pub plan: AcquisitionPlan,
+}
+
+/// Validates `req` against `scene` and resolves everything a run needs.
+pub fn prepare(req: &SimulateRequest, scene: Scene) -> Result<PreparedRun> {
     let layout = req.layout.build()?;
     let m = validate_request(req, layout.len())?;
-    let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let model = ForwardModel::new(&scene, layout.projection(), &hints, req.bins)?;
-    let world = SimWorld::new(model, noise_seed(req.seed), req.timing);
     if req.backend == Backend::Sim && !req.faults.is_empty() {
         return Err(Error::invalid(
             "inject",
-            "faults are injected into the emulators: use --backend emulated",
+            "faults are injected into the emulators: use the emulated backend",
         ));
     }
-    // The emulators live as long as this value; dropping it at the end shuts them down.
-    let mut emulated = None;
-    let mut rig = match req.backend {
-        Backend::Sim => world.rig(),
-        Backend::Emulated => {
-            let mut e =
-                r3dcgi_sim::emulated::EmulatedRig::start(&world, FaultPlan::new(&req.faults))
-                    .await
-                    .map_err(|e| {
-                        Error::invalid("backend", format!("cannot start the emulated rig: {e}"))
-                    })?;
-            let rig = e
-                .take_rig()
-                .ok_or_else(|| Error::invalid("backend", "the emulated rig was already taken"))?;
-            emulated = Some(e);
-            rig
-        }
-    };
     let pulser = PulserSettings {
         pulses_per_trigger: req.pulses_per_pattern,
+        period_s: 1.0 / req.repetition_rate_hz,
         ..default_pulser()
     };
-    let devices = serde_json::to_value(rig.describe()).unwrap_or(serde_json::Value::Null);
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
         backend: req.backend.as_str().into(),
@@ -346,25 +354,70 @@ pub async fn simulate(
         bins: req.bins,
         image_size: req.image_size,
         timing: req.timing,
-        devices,
+        devices: serde_json::Value::Null,
         injected_faults: req.faults.iter().map(ToString::to_string).collect(),
+        daemon: None,
     };
-    std::fs::create_dir_all(&req.out).map_err(|e| Error::io(&req.out, e))?;
-    write_json(&req.out.join("spec.json"), &spec)?;
     let plan = AcquisitionPlan {
         patterns: m,
         seed: req.seed,
         pulser,
         bins: req.bins,
     };
-    let mut progress = progress;
-    let t_acq = Instant::now();
-    let outcome = acquire(&mut rig, &layout, &plan, stop, |i, _| progress(i + 1, m)).await;
-    let simulate_s = t_acq.elapsed().as_secs_f64();
-    drop(rig);
-    drop(emulated);
+    Ok(PreparedRun {
+        spec,
+        layout,
+        scene,
+        plan,
+    })
+}
+
+/// A rig on the simulated world of `prepared`: the simulated devices, or the real drivers on the
+/// emulators (returned too: they run as long as that value lives).
+pub async fn open_sim_rig(
+    prepared: &PreparedRun,
+    backend: Backend,
+    faults: &[Injection],
+) -> Result<(Rig, Option<EmulatedRig>)> {
+    let hints: Vec<MirrorSet> = prepared
+        .layout
+        .cells()
+        .iter()
+        .map(|c| c.mirrors.clone())
+        .collect();
+    let model = ForwardModel::new(
+        &prepared.scene,
+        prepared.layout.projection(),
+        &hints,
+        prepared.plan.bins,
+    )?;
+    let world = SimWorld::new(model, prepared.spec.noise_seed, prepared.spec.timing);
+    match backend {
+        Backend::Sim => Ok((world.rig(), None)),
+        Backend::Emulated => {
+            let mut e = EmulatedRig::start(&world, FaultPlan::new(faults))
+                .await
+                .map_err(|e| {
+                    Error::invalid("backend", format!("cannot start the emulated rig: {e}"))
+                })?;
+            let rig = e
+                .take_rig()
+                .ok_or_else(|| Error::invalid("backend", "the emulated rig was already taken"))?;
+            Ok((rig, Some(e)))
+        }
+    }
+}
+
+/// Writes the raw data, the reconstruction and `summary.json` of an acquisition into `dir`.
+pub fn write_results(
+    dir: &Path,
+    prepared: &PreparedRun,
+    outcome: &AcquisitionOutcome,
+    simulate_s: f64,
+    started: Instant,
+) -> Result<Summary> {
     let histograms = HistogramSet {
-        bins: req.bins.bins as usize,
+        bins: prepared.plan.bins.bins as usize,
         counts: outcome
             .histograms
             .iter()
@@ -372,38 +425,67 @@ pub async fn simulate(
             .collect(),
         saturated: outcome.histograms.iter().map(|h| h.saturated).collect(),
     };
-    write_raw(&req.out, &outcome.patterns, &histograms)?;
+    write_raw(dir, &outcome.patterns, &histograms)?;
+    let spec = &prepared.spec;
     let (slices, reconstruct_s) = reconstruct_and_write(
-        &req.out,
-        &spec,
-        &layout,
-        &scene,
+        dir,
+        spec,
+        &prepared.layout,
+        &prepared.scene,
         &outcome.patterns,
         &histograms,
-        req.method,
+        spec.method,
     )?;
     let summary = Summary {
         status: outcome.status,
         backend: spec.backend.clone(),
-        layout: layout.summary(),
-        field_radius_mm: layout.field_radius_mm(),
-        patterns: m,
+        layout: prepared.layout.summary(),
+        field_radius_mm: prepared.layout.field_radius_mm(),
+        patterns: prepared.plan.patterns,
         patterns_completed: outcome.patterns.len(),
-        sampling_ratio: req.sampling_ratio,
-        seed: req.seed,
-        method: req.method,
-        bin_width_s: req.bins.bin_width_s,
+        sampling_ratio: spec.sampling_ratio,
+        seed: spec.seed,
+        method: spec.method,
+        bin_width_s: spec.bins.bin_width_s,
         slices,
         timings: Timings {
             simulate_s,
             reconstruct_s,
-            total_s: t_start.elapsed().as_secs_f64(),
+            total_s: started.elapsed().as_secs_f64(),
         },
-        error: outcome.error,
-        safety: Some(outcome.safety),
+        error: outcome.error.clone(),
+        safety: Some(outcome.safety.clone()),
     };
-    write_json(&req.out.join("summary.json"), &summary)?;
+    write_json(&dir.join("summary.json"), &summary)?;
     Ok(summary)
+}
+
+/// Simulates a whole run on the physics simulator and writes the run folder.
+/// `progress(done, total)` is called after each pattern; setting `stop` ends the run early with
+/// status `interrupted`, keeping what was measured.
+pub async fn simulate(
+    req: &SimulateRequest,
+    stop: Arc<AtomicBool>,
+    progress: impl FnMut(usize, usize) + Send,
+) -> Result<Summary> {
+    let t_start = Instant::now();
+    let scene = Scene::load(&req.scene)?;
+    let mut prepared = prepare(req, scene)?;
+    let (mut rig, emulated) = open_sim_rig(&prepared, req.backend, &req.faults).await?;
+    prepared.spec.devices = serde_json::to_value(rig.describe()).unwrap_or(serde_json::Value::Null);
+    std::fs::create_dir_all(&req.out).map_err(|e| Error::io(&req.out, e))?;
+    write_json(&req.out.join("spec.json"), &prepared.spec)?;
+    let m = prepared.plan.patterns;
+    let mut progress = progress;
+    let t_acq = Instant::now();
+    let outcome = acquire(&mut rig, &prepared.layout, &prepared.plan, stop, |i, _| {
+        progress(i + 1, m)
+    })
+    .await;
+    let simulate_s = t_acq.elapsed().as_secs_f64();
+    drop(rig);
+    drop(emulated);
+    write_results(&req.out, &prepared, &outcome, simulate_s, t_start)
 }
 
 /// Recomputes every result of the run folder `dir` from `spec.json`, `patterns.npy` and
@@ -603,7 +685,122 @@ fn reconstruct_and_write(
     let depth_f32: Vec<f64> = depth.iter().map(|d| d.unwrap_or(0.0)).collect();
     write_f32(&out.join("depth.npy"), &depth_f32, n, n)?;
     render::write_depth(&out.join("depth.png"), &depth, n)?;
+    write_point_cloud(
+        &out.join("pointcloud.ply"),
+        &depth,
+        n,
+        layout.field_radius_mm(),
+    )?;
     Ok((summaries, reconstruct_s))
+}
+
+/// Writes the depth map as an ASCII PLY point cloud: one vertex per pixel that has a depth, at
+/// its position in the target plane (x right, y up, metres) and its depth as z.
+pub fn write_point_cloud(
+    path: &Path,
+    depth: &[Option<f64>],
+    n: usize,
+    field_radius_mm: f64,
+) -> Result<()> {
+    use std::fmt::Write as _;
+    let points: Vec<(f64, f64, f64)> = depth
+        .iter()
+        .enumerate()
+        .filter_map(|(px, d)| {
+            let d = (*d)?;
+            let (row, col) = (px / n, px % n);
+            let half = field_radius_mm * 1e-3;
+            let x = ((col as f64 + 0.5) / n as f64 * 2.0 - 1.0) * half;
+            let y = (1.0 - (row as f64 + 0.5) / n as f64 * 2.0) * half;
+            Some((x, y, d))
+        })
+        .collect();
+    let mut text = String::with_capacity(64 + points.len() * 40);
+    let _ = write!(
+        text,
+        "ply\nformat ascii 1.0\ncomment r3dcgi depth map: x, y in the target plane, z the depth, metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+        points.len()
+    );
+    for (x, y, z) in points {
+        let _ = writeln!(text, "{x:.6} {y:.6} {z:.6}");
+    }
+    std::fs::write(path, text).map_err(|e| Error::io(path, e))
+}
+
+/// Writes a preview of a run in progress to `path` (atomically): the depth map of what has been
+/// measured so far.
+pub fn write_preview(
+    path: &Path,
+    prepared: &PreparedRun,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+) -> Result<()> {
+    let spec = &prepared.spec;
+    let settings = ReconSettings {
+        layout: &prepared.layout,
+        scene: &prepared.scene,
+        bins: spec.bins,
+        pulses_per_pattern: spec.pulses_per_pattern,
+        saturation_counts: Some(prepared.scene.detector.saturation_counts_per_bin),
+        method: spec.method,
+        max_slices: MAX_SLICES,
+    };
+    let results = reconstruct(&settings, patterns, histograms);
+    let n = spec.image_size;
+    let cover = prepared.layout.pixel_cover(n, 4);
+    let images: Vec<(bool, f64, Vec<f64>)> = results
+        .iter()
+        .map(|r| {
+            (
+                r.empty_reason.is_none(),
+                r.window.depth_m,
+                cover.resample(&r.cells),
+            )
+        })
+        .collect();
+    let depth = depth_map(&images, n);
+    let tmp = path.with_extension("png.tmp");
+    render::write_depth(&tmp, &depth, n)?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// Writes `patterns.npy`, `histograms.npy` and `saturated.npy` from the run's chunk file (what a
+/// daemon stores while acquiring), for a folder whose run never finished. No-op without one.
+pub fn materialize_chunks(dir: &Path) -> Result<usize> {
+    if !dir.join(crate::storage::CHUNK_FILE).is_file() {
+        return Ok(0);
+    }
+    let (patterns, histograms) = read_chunk_file(dir)?;
+    write_raw(dir, &patterns, &histograms)?;
+    Ok(patterns.len())
+}
+
+fn read_chunk_file(dir: &Path) -> Result<(PatternSet, HistogramSet)> {
+    let path = dir.join(crate::storage::CHUNK_FILE);
+    let read = crate::storage::read_chunks(dir).map_err(|e| Error::RunFolder {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    if let Some(damage) = &read.damage {
+        tracing::warn!(
+            "{}: {damage}; the {} patterns before it are used",
+            path.display(),
+            read.patterns
+        );
+    }
+    let words = read.cells.div_ceil(64);
+    let mut patterns = PatternSet::new(read.cells);
+    for m in 0..read.patterns {
+        patterns.push_words(&read.pattern_words[m * words..(m + 1) * words]);
+    }
+    Ok((
+        patterns,
+        HistogramSet {
+            bins: read.bins,
+            counts: read.counts,
+            saturated: read.saturated,
+        },
+    ))
 }
 
 fn slice_summary(
@@ -717,6 +914,24 @@ pub fn read_raw(dir: &Path, cells: usize, bins: usize) -> Result<(PatternSet, Hi
         message,
     };
     let p = dir.join("patterns.npy");
+    // A daemon run that never finished (crash, kill -9) has only its chunk file.
+    if !p.is_file()
+        && !dir.join("histograms.npy").is_file()
+        && dir.join(crate::storage::CHUNK_FILE).is_file()
+    {
+        let (patterns, histograms) = read_chunk_file(dir)?;
+        if patterns.cells() != cells || histograms.bins != bins {
+            return Err(folder_err(
+                &dir.join(crate::storage::CHUNK_FILE),
+                format!(
+                    "holds {} cells x {} bins; spec.json says {cells} x {bins}",
+                    patterns.cells(),
+                    histograms.bins
+                ),
+            ));
+        }
+        return Ok((patterns, histograms));
+    }
     let pat: Array2<u8> = ndarray_npy::read_npy(&p)
         .map_err(|e| folder_err(&p, format!("not an M x cells u8 array: {e}")))?;
     if pat.ncols() != cells {

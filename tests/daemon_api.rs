@@ -58,7 +58,11 @@ impl Reply {
 }
 
 async fn send(config: Config, req: Request<Body>) -> Reply {
-    let app = router(AppState::new(config));
+    send_to(AppState::open(config).expect("state"), req).await
+}
+
+async fn send_to(state: AppState, req: Request<Body>) -> Reply {
+    let app = router(state);
     let resp = tokio::time::timeout(WAIT, app.oneshot(req))
         .await
         .expect("response in time")
@@ -127,7 +131,7 @@ async fn ready_reports_storage_backend_and_interlock() {
         "the readiness check creates the data directory"
     );
     assert!(
-        std::fs::read_dir(&data).expect("dir").next().is_none(),
+        !data.join(".r3dcgi-ready-probe").exists(),
         "the probe file is removed"
     );
 }
@@ -137,9 +141,17 @@ async fn ready_is_503_when_storage_is_not_writable() {
     let dir = tempfile::tempdir().expect("tempdir");
     let file = dir.path().join("a-file");
     std::fs::write(&file, b"x").expect("write");
-    let mut c = config(&file.join("below-a-file"));
-    c.safety.emission_permitted = false;
-    let r = send(c, get("/v1/ready", Some(TOKEN))).await;
+    // A data directory that cannot be created stops the daemon at start-up, naming it.
+    let e = AppState::open(config(&file.join("below-a-file"))).expect_err("refused");
+    assert!(e.to_string().contains("below-a-file"), "{e}");
+    // One that stops being writable later makes the daemon unready.
+    let data = dir.path().join("data");
+    let mut c = config(&data);
+    c.safety.emission_permitted = Some(false);
+    let state = AppState::open(c).expect("state");
+    std::fs::remove_dir_all(&data).expect("remove");
+    std::fs::write(&data, b"now a file").expect("write");
+    let r = send_to(state, get("/v1/ready", Some(TOKEN))).await;
     assert_eq!(r.status, StatusCode::SERVICE_UNAVAILABLE);
     let v = r.json();
     assert_eq!(v["ready"], false);
@@ -351,7 +363,7 @@ async fn an_oversized_body_is_a_413_problem() {
     let r = send(config(dir.path()), req).await;
     let p = r.assert_problem(413, "payload-too-large");
     assert!(p["detail"].as_str().is_some_and(|d| d.contains("1048576")));
-    // Exactly at the limit it is not refused for size (the path does not exist yet: 404).
+    // Exactly at the limit it is not refused for size (but for its missing content type).
     let ok = vec![b' '; 1 << 20];
     let req = Request::builder()
         .method(Method::POST)
@@ -362,7 +374,7 @@ async fn an_oversized_body_is_a_413_problem() {
         .expect("request");
     assert_eq!(
         send(config(dir.path()), req).await.status,
-        StatusCode::NOT_FOUND
+        StatusCode::UNSUPPORTED_MEDIA_TYPE
     );
 }
 
@@ -409,9 +421,31 @@ async fn openapi_is_served_and_every_documented_path_is_routed() {
     for path in ["/v1/health", "/v1/ready", "/v1/devices", "/v1/openapi.json"] {
         assert!(paths.contains_key(path), "{path} is missing from the spec");
     }
-    for path in paths.keys() {
-        let r = send(config(dir.path()), get(path, Some(TOKEN))).await;
-        assert_eq!(r.status, StatusCode::OK, "documented {path} is not routed");
+    for (path, ops) in paths {
+        // Path parameters get plausible values: an unknown run is `run-not-found`, which still
+        // proves the route exists (only `not-found` and `method-not-allowed` would not).
+        let concrete = path
+            .replace("{id}", "r-20260101T000000Z-000000")
+            .replace("{file}", "summary.json")
+            .replace("{slice}", "0.png")
+            .replace("{k}", "0");
+        for method in ops.as_object().expect("operations").keys() {
+            let req = Request::builder()
+                .method(method.to_uppercase().as_str())
+                .uri(&concrete)
+                .header(header::AUTHORIZATION, format!("Bearer {TOKEN}"))
+                .header(header::CONTENT_TYPE, "application/json")
+                .body(Body::from("{}"))
+                .expect("request");
+            let r = send(config(dir.path()), req).await;
+            if r.content_type() == "application/problem+json" {
+                let kind = r.json()["type"].as_str().unwrap_or("").to_owned();
+                assert!(
+                    !kind.ends_with(":not-found") && !kind.ends_with(":method-not-allowed"),
+                    "documented {method} {path} is not routed ({kind})"
+                );
+            }
+        }
     }
     let schemes = &served["components"]["securitySchemes"]["bearer"];
     assert_eq!(schemes["scheme"], "bearer");
@@ -428,7 +462,7 @@ async fn serves_over_a_real_loopback_listener_and_shuts_down_gracefully() {
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(daemon::serve_listener(
         listener,
-        AppState::new(config(dir.path())),
+        AppState::open(config(dir.path())).expect("state"),
         async move {
             let _ = stopped.await;
         },
@@ -563,6 +597,7 @@ selector = "usb:0403:6001:A1B2C3"
             bind: Some("127.0.0.1:9100".parse().expect("addr")),
             data_dir: Some(dir.path().join("data")),
             backend: Some(BackendChoice::Sim),
+            sim_timing: None,
         },
         Some("env-token-0123456789".to_owned()),
     )
@@ -576,7 +611,7 @@ selector = "usb:0403:6001:A1B2C3"
     assert_eq!(c.laser.max_pulse_energy_j, 2e-7);
     assert_eq!(c.layouts.max_cells, 4096);
     assert!(c.auth.open_reads);
-    assert!(!c.safety.emission_permitted);
+    assert_eq!(c.safety.emission_permitted, Some(false));
     assert_eq!(
         c.auth.tokens,
         [

@@ -109,6 +109,7 @@ fn simulated_log_polar(rotation_deg: f64, scale: f64, seed: u64) -> Array2<f64> 
         seed,
         method: Method::Gi,
         pulses_per_pattern: PULSES_PER_PATTERN,
+        repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
         bins: BinSettings {
             bin_width_s: 100e-12,
             bins: 1024,

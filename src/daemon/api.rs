@@ -5,13 +5,15 @@
 
 use super::auth;
 use super::config::BackendChoice;
-use super::problem::{ApiError, Problem};
+use super::problem::{ApiError, FieldError, Problem};
+use super::runs::{Progress, RunView, SafetyStopReport};
+use super::runs_api;
 use super::AppState;
 use axum::extract::{DefaultBodyLimit, Request, State};
 use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -49,8 +51,10 @@ pub struct Check {
 pub struct Interlock {
     /// Whether the laser may emit during a run.
     pub emission_permitted: bool,
-    /// Where that comes from (`config`: `safety.emission_permitted`).
+    /// Where that comes from (`config`: `safety.emission_permitted`; an input file if set).
     pub source: String,
+    /// Why emission is not permitted, if it is not.
+    pub detail: Option<String>,
 }
 
 /// `GET /v1/ready`: whether the daemon can take runs now.
@@ -141,7 +145,25 @@ pub struct Devices {
         title = "r3dcgi acquisition daemon",
         description = "REST v1 of `r3dcgi serve`. Errors are RFC 9457 `application/problem+json` with `type` = `urn:r3dcgi:problem:<name>`."
     ),
-    paths(health, ready, devices, openapi_json),
+    paths(
+        health,
+        ready,
+        devices,
+        openapi_json,
+        runs_api::post_run,
+        runs_api::list_runs,
+        runs_api::get_run,
+        runs_api::cancel_run,
+        runs_api::run_events,
+        runs_api::run_result,
+        runs_api::run_slice,
+        runs_api::run_slice_logpolar,
+        runs_api::run_preview,
+        runs_api::safety_stop,
+        runs_api::get_scene,
+        runs_api::put_scene,
+        runs_api::metrics
+    ),
     components(schemas(
         Health,
         Ready,
@@ -150,12 +172,24 @@ pub struct Devices {
         Devices,
         Device,
         DiscoveredDevice,
-        Problem
+        Problem,
+        FieldError,
+        runs_api::RunRequest,
+        runs_api::RunCreated,
+        runs_api::RunList,
+        runs_api::SceneView,
+        RunView,
+        Progress,
+        SafetyStopReport
     )),
     modifiers(&BearerSecurity),
     security(("bearer" = [])),
-    tags((name = "service", description = "Liveness, readiness and the API description"),
-         (name = "devices", description = "The rig's devices"))
+    tags((name = "service", description = "Liveness, readiness, metrics and the API description"),
+         (name = "devices", description = "The rig's devices"),
+         (name = "runs", description = "Acquisitions: one at a time"),
+         (name = "results", description = "What a run produced"),
+         (name = "safety", description = "Make the rig safe"),
+         (name = "simulator", description = "The simulated scene"))
 )]
 pub struct ApiDoc;
 
@@ -187,11 +221,36 @@ pub fn openapi_json_string() -> String {
 /// clients without a token), then the routes with problem+json fallbacks for 404 and 405.
 pub fn router(state: AppState) -> Router {
     let limit = state.config().max_body_bytes;
+    let metrics = state.metrics().clone();
     Router::new()
         .route("/v1/health", get(health))
         .route("/v1/ready", get(ready))
         .route("/v1/devices", get(devices))
         .route("/v1/openapi.json", get(openapi_json))
+        .route(
+            "/v1/runs",
+            post(runs_api::post_run).get(runs_api::list_runs),
+        )
+        .route("/v1/runs/{id}", get(runs_api::get_run))
+        .route("/v1/runs/{id}/cancel", post(runs_api::cancel_run))
+        .route("/v1/runs/{id}/events", get(runs_api::run_events))
+        .route("/v1/runs/{id}/preview.png", get(runs_api::run_preview))
+        .route("/v1/runs/{id}/slices/{slice}", get(runs_api::run_slice))
+        .route(
+            "/v1/runs/{id}/slices/{slice}/logpolar.npy",
+            get(runs_api::run_slice_logpolar),
+        )
+        .route("/v1/runs/{id}/{file}", get(runs_api::run_result))
+        .route("/v1/safety/stop", post(runs_api::safety_stop))
+        .route(
+            "/v1/sim/scene",
+            get(runs_api::get_scene).put(runs_api::put_scene),
+        )
+        .route("/metrics", get(runs_api::metrics))
+        .route_layer(middleware::from_fn_with_state(
+            metrics,
+            super::metrics::track,
+        ))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(
@@ -269,23 +328,48 @@ pub async fn ready(State(state): State<AppState>) -> Response {
             detail: format!("storage check failed: {e}"),
         },
     };
-    let backend = Check {
-        ok: true,
-        detail: match config.backend {
-            BackendChoice::Sim => "simulated devices (always available)".to_owned(),
-            BackendChoice::Emulated => {
-                "real drivers against emulators (started per run)".to_owned()
-            }
-            BackendChoice::Hardware => "real devices".to_owned(),
+    let backend = match config.backend {
+        BackendChoice::Sim => Check {
+            ok: true,
+            detail: "simulated devices (always available)".to_owned(),
+        },
+        BackendChoice::Emulated => Check {
+            ok: true,
+            detail: "real drivers against emulators (started per run)".to_owned(),
+        },
+        BackendChoice::Hardware => match state.runs().hardware() {
+            Some(hw) if hw.all_connected() => Check {
+                ok: true,
+                detail: "every device is connected".to_owned(),
+            },
+            Some(hw) => Check {
+                ok: false,
+                detail: hw
+                    .status()
+                    .into_iter()
+                    .filter(|d| d.state != "connected")
+                    .map(|d| format!("{} ({}) is {}", d.role, d.selector, d.state))
+                    .collect::<Vec<_>>()
+                    .join("; "),
+            },
+            None => Check {
+                ok: false,
+                detail: "no device manager".to_owned(),
+            },
         },
     };
+    let interlock_ok = state.runs().interlock_permits();
     let body = Ready {
         ready: storage.ok && backend.ok,
         storage,
         backend,
         interlock: Interlock {
-            emission_permitted: config.safety.emission_permitted_for(config.backend),
-            source: "config".to_owned(),
+            emission_permitted: interlock_ok.is_ok(),
+            source: match &config.safety.interlock_input {
+                Some(p) => format!("config and input {}", p.display()),
+                None => "config".to_owned(),
+            },
+            detail: interlock_ok.err(),
         },
     };
     let status = if body.ready {
@@ -397,9 +481,25 @@ pub async fn devices(State(state): State<AppState>) -> Json<Devices> {
             )),
         ),
     };
+    let devices = match state.runs().hardware() {
+        Some(hw) => hw
+            .status()
+            .into_iter()
+            .map(|d| Device {
+                role: d.role,
+                backend: "hardware".to_owned(),
+                model: d.model,
+                identity: d
+                    .identity
+                    .unwrap_or_else(|| format!("{} (not connected)", d.selector)),
+                state: d.state,
+            })
+            .collect(),
+        None => backend_devices(backend),
+    };
     Json(Devices {
         backend: backend.as_str().to_owned(),
-        devices: backend_devices(backend),
+        devices,
         discovered,
         discovery_error,
     })

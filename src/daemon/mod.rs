@@ -2,12 +2,18 @@
 //!
 //! [`api::router`] builds the whole HTTP surface from an [`AppState`], so tests drive it
 //! in-process; [`serve`] binds, serves and shuts down gracefully. Configuration is in [`config`],
-//! access control in [`auth`], the error bodies in [`problem`].
+//! access control in [`auth`], the error bodies in [`problem`], runs in [`runs`] and their
+//! endpoints in [`runs_api`], real devices in [`hardware`], metrics in [`metrics`].
 
 pub mod api;
 pub mod auth;
 pub mod config;
+pub mod events;
+pub mod hardware;
+pub mod metrics;
 pub mod problem;
+pub mod runs;
+pub mod runs_api;
 
 pub use api::{router, ApiDoc};
 pub use config::{BackendChoice, Config, ConfigError, Overrides};
@@ -18,8 +24,8 @@ use std::sync::Arc;
 use std::time::Instant;
 use tokio::net::TcpListener;
 
-/// What every handler shares: the validated config and the process's start time. Cheap to
-/// clone (one `Arc`), as axum clones state per request.
+/// What every handler shares: the validated config, the run manager, the metrics and the
+/// process's start time. Cheap to clone (one `Arc`), as axum clones state per request.
 #[derive(Debug, Clone)]
 pub struct AppState {
     inner: Arc<Inner>,
@@ -29,17 +35,43 @@ pub struct AppState {
 struct Inner {
     config: Config,
     started: Instant,
+    runs: runs::RunManager,
+    metrics: Arc<metrics::Metrics>,
 }
 
 impl AppState {
-    /// State for a config that has already passed [`Config::validate`].
-    pub fn new(config: Config) -> Self {
-        Self {
+    /// State for a config that has already passed [`Config::validate`]: creates the data
+    /// directory, opens the catalogue (recovering runs a crashed process left) and, on the
+    /// hardware backend, starts connecting the devices. Needs a tokio runtime.
+    pub fn open(config: Config) -> Result<Self, DaemonError> {
+        std::fs::create_dir_all(&config.data_dir).map_err(|e| DaemonError::DataDir {
+            path: config.data_dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let metrics = Arc::new(metrics::Metrics::default());
+        let runs =
+            runs::RunManager::open(&config, metrics.clone()).map_err(|e| DaemonError::DataDir {
+                path: config.data_dir.display().to_string(),
+                message: e.to_string(),
+            })?;
+        Ok(Self {
             inner: Arc::new(Inner {
                 config,
                 started: Instant::now(),
+                runs,
+                metrics,
             }),
-        }
+        })
+    }
+
+    /// The run manager.
+    pub fn runs(&self) -> &runs::RunManager {
+        &self.inner.runs
+    }
+
+    /// The metrics.
+    pub fn metrics(&self) -> &Arc<metrics::Metrics> {
+        &self.inner.metrics
     }
 
     /// The config the daemon runs with.
@@ -111,7 +143,8 @@ pub async fn serve(
             addr: config.bind.to_string(),
             message: e.to_string(),
         })?;
-    serve_listener(listener, AppState::new(config), shutdown).await
+    let state = AppState::open(config)?;
+    serve_listener(listener, state, shutdown).await
 }
 
 /// Serves on an already bound listener (tests bind port 0) until `shutdown` completes; requests
@@ -137,12 +170,22 @@ pub async fn serve_listener(
     if config.auth.tokens.is_empty() && !config.auth.open_reads {
         tracing::warn!("no access token configured: every request except /v1/health and /v1/openapi.json will be refused (set auth.tokens or R3DCGI_TOKEN)");
     }
-    axum::serve(listener, router(state))
-        .with_graceful_shutdown(shutdown)
+    // On the shutdown signal: stop the active run and make the rig safe first, then let the
+    // server finish the requests in flight (event streams end when the manager shuts down).
+    let manager = state.runs().clone();
+    let stopping = async move {
+        shutdown.await;
+        manager.shutdown().await;
+    };
+    let result = axum::serve(listener, router(state.clone()))
+        .with_graceful_shutdown(stopping)
         .await
         .map_err(|e| DaemonError::Serve {
             message: e.to_string(),
-        })?;
+        });
+    // Whatever ended the server (an error included), the rig ends safe; make-safe is idempotent.
+    state.runs().shutdown().await;
+    result?;
     tracing::info!("r3dcgi daemon stopped");
     Ok(())
 }

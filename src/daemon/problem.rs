@@ -33,6 +33,24 @@ pub struct Problem {
     /// The request path the problem is about, when it helps.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instance: Option<String>,
+    /// `invalid-request`: one entry per invalid field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub errors: Option<Vec<FieldError>>,
+    /// `instrument-busy`: the run that holds the instrument.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub active_run: Option<String>,
+    /// `run-not-finished`, `run-finished`: the run's state now.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<String>,
+}
+
+/// One invalid field of a request.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct FieldError {
+    /// The field, as a JSON path into the body (`layout.rings`, `pulses_per_pattern`).
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
 }
 
 /// Everything a request can fail with; each variant maps to one status and one problem type.
@@ -64,6 +82,109 @@ pub enum ApiError {
         /// The limit, bytes.
         limit: usize,
     },
+    /// The body is not `application/json`.
+    #[error("the body must be `application/json`, not `{content_type}`")]
+    UnsupportedMediaType {
+        /// The content type given.
+        content_type: String,
+    },
+    /// The body is not well-formed JSON (or not an object).
+    #[error("the body is not a JSON object: {message}")]
+    MalformedBody {
+        /// The parser's message.
+        message: String,
+    },
+    /// One or more fields are invalid.
+    #[error("the request has {} invalid field(s): {}", errors.len(), errors.iter().map(|e| format!("{}: {}", e.field, e.message)).collect::<Vec<_>>().join("; "))]
+    InvalidRequest {
+        /// One entry per field.
+        errors: Vec<FieldError>,
+    },
+    /// Another run holds the instrument.
+    #[error("the instrument is busy with run {active_run}; cancel it or wait for it to end")]
+    InstrumentBusy {
+        /// That run.
+        active_run: String,
+    },
+    /// The interlock does not permit emission.
+    #[error("{message}")]
+    InterlockOpen {
+        /// Why.
+        message: String,
+    },
+    /// A device is not connected.
+    #[error("{message}")]
+    DeviceUnavailable {
+        /// Which and why.
+        message: String,
+    },
+    /// The daemon is shutting down.
+    #[error("the daemon is shutting down and takes no new runs")]
+    ShuttingDown,
+    /// The run id is not a valid id (it could never name a run).
+    #[error("`{id}` is not a run id (expected r-<time>-<hex>)")]
+    InvalidRunId {
+        /// What was given.
+        id: String,
+    },
+    /// No run has this id.
+    #[error("no run `{id}`")]
+    RunNotFound {
+        /// The id.
+        id: String,
+    },
+    /// The run has no such result (yet).
+    #[error("run `{id}` has no result `{name}`")]
+    ResultNotFound {
+        /// The run.
+        id: String,
+        /// The result asked for.
+        name: String,
+    },
+    /// The run's results are written once it has ended.
+    #[error(
+        "run `{id}` is {state}: its results are written when it ends (use /preview.png meanwhile)"
+    )]
+    RunNotFinished {
+        /// The run.
+        id: String,
+        /// Its state.
+        state: String,
+    },
+    /// The run has ended already.
+    #[error("run `{id}` has already ended ({state})")]
+    RunFinished {
+        /// The run.
+        id: String,
+        /// Its state.
+        state: String,
+    },
+    /// The `Idempotency-Key` header is unusable.
+    #[error("invalid Idempotency-Key: {message}")]
+    InvalidIdempotencyKey {
+        /// What is wrong.
+        message: String,
+    },
+    /// The key was used before with another request.
+    #[error("Idempotency-Key `{key}` was used for run {run} with a different request")]
+    IdempotencyKeyReused {
+        /// The key.
+        key: String,
+        /// The run created with it.
+        run: String,
+    },
+    /// The endpoint exists only with the simulated backends.
+    #[error("the daemon runs on the {backend} backend: there is no simulated scene")]
+    NotSimulated {
+        /// The backend.
+        backend: String,
+    },
+    /// Storage failed.
+    #[error("storage failed: {message}")]
+    Storage {
+        /// What went wrong.
+        message: String,
+    },
     /// A bug or an unexpected failure; the detail shown to clients is generic.
     #[error("internal error")]
     Internal {
@@ -80,6 +201,22 @@ impl ApiError {
             ApiError::NotFound { .. } => "not-found",
             ApiError::MethodNotAllowed { .. } => "method-not-allowed",
             ApiError::PayloadTooLarge { .. } => "payload-too-large",
+            ApiError::UnsupportedMediaType { .. } => "unsupported-media-type",
+            ApiError::MalformedBody { .. } => "malformed-body",
+            ApiError::InvalidRequest { .. } => "invalid-request",
+            ApiError::InstrumentBusy { .. } => "instrument-busy",
+            ApiError::InterlockOpen { .. } => "interlock",
+            ApiError::DeviceUnavailable { .. } => "device-unavailable",
+            ApiError::ShuttingDown => "shutting-down",
+            ApiError::InvalidRunId { .. } => "invalid-run-id",
+            ApiError::RunNotFound { .. } => "run-not-found",
+            ApiError::ResultNotFound { .. } => "result-not-found",
+            ApiError::RunNotFinished { .. } => "run-not-finished",
+            ApiError::RunFinished { .. } => "run-finished",
+            ApiError::InvalidIdempotencyKey { .. } => "invalid-idempotency-key",
+            ApiError::IdempotencyKeyReused { .. } => "idempotency-key-reused",
+            ApiError::NotSimulated { .. } => "not-simulated",
+            ApiError::Storage { .. } => "storage",
             ApiError::Internal { .. } => "internal",
         }
     }
@@ -91,7 +228,25 @@ impl ApiError {
             ApiError::NotFound { .. } => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            ApiError::Internal { .. } => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::MalformedBody { .. }
+            | ApiError::InvalidRunId { .. }
+            | ApiError::InvalidIdempotencyKey { .. } => StatusCode::BAD_REQUEST,
+            ApiError::InvalidRequest { .. } | ApiError::IdempotencyKeyReused { .. } => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
+            ApiError::InstrumentBusy { .. }
+            | ApiError::InterlockOpen { .. }
+            | ApiError::RunNotFinished { .. }
+            | ApiError::RunFinished { .. }
+            | ApiError::NotSimulated { .. } => StatusCode::CONFLICT,
+            ApiError::DeviceUnavailable { .. } | ApiError::ShuttingDown => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
+            ApiError::RunNotFound { .. } | ApiError::ResultNotFound { .. } => StatusCode::NOT_FOUND,
+            ApiError::Storage { .. } | ApiError::Internal { .. } => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
         }
     }
 
@@ -102,6 +257,22 @@ impl ApiError {
             ApiError::NotFound { .. } => "Not found",
             ApiError::MethodNotAllowed { .. } => "Method not allowed",
             ApiError::PayloadTooLarge { .. } => "Payload too large",
+            ApiError::UnsupportedMediaType { .. } => "Unsupported media type",
+            ApiError::MalformedBody { .. } => "Malformed body",
+            ApiError::InvalidRequest { .. } => "Invalid request",
+            ApiError::InstrumentBusy { .. } => "Instrument busy",
+            ApiError::InterlockOpen { .. } => "Emission not permitted",
+            ApiError::DeviceUnavailable { .. } => "Device unavailable",
+            ApiError::ShuttingDown => "Shutting down",
+            ApiError::InvalidRunId { .. } => "Invalid run id",
+            ApiError::RunNotFound { .. } => "Run not found",
+            ApiError::ResultNotFound { .. } => "Result not found",
+            ApiError::RunNotFinished { .. } => "Run not finished",
+            ApiError::RunFinished { .. } => "Run already ended",
+            ApiError::InvalidIdempotencyKey { .. } => "Invalid idempotency key",
+            ApiError::IdempotencyKeyReused { .. } => "Idempotency key reused",
+            ApiError::NotSimulated { .. } => "Not simulated",
+            ApiError::Storage { .. } => "Storage failure",
             ApiError::Internal { .. } => "Internal error",
         }
     }
@@ -112,6 +283,10 @@ impl ApiError {
             ApiError::NotFound { path } | ApiError::MethodNotAllowed { path, .. } => {
                 Some(path.clone())
             }
+            ApiError::RunNotFound { id }
+            | ApiError::ResultNotFound { id, .. }
+            | ApiError::RunNotFinished { id, .. }
+            | ApiError::RunFinished { id, .. } => Some(format!("/v1/runs/{id}")),
             _ => None,
         };
         Problem {
@@ -120,14 +295,31 @@ impl ApiError {
             status: self.status().as_u16(),
             detail: self.to_string(),
             instance,
+            errors: match self {
+                ApiError::InvalidRequest { errors } => Some(errors.clone()),
+                _ => None,
+            },
+            active_run: match self {
+                ApiError::InstrumentBusy { active_run } => Some(active_run.clone()),
+                _ => None,
+            },
+            state: match self {
+                ApiError::RunNotFinished { state, .. } | ApiError::RunFinished { state, .. } => {
+                    Some(state.clone())
+                }
+                _ => None,
+            },
         }
     }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if let ApiError::Internal { message } = &self {
-            tracing::error!(kind = self.kind(), "{message}");
+        match &self {
+            ApiError::Internal { message } | ApiError::Storage { message } => {
+                tracing::error!(kind = self.kind(), "{message}");
+            }
+            _ => {}
         }
         let body = serde_json::to_vec(&self.problem()).unwrap_or_default();
         let mut response = (self.status(), body).into_response();

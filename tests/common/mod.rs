@@ -34,6 +34,7 @@ pub fn request(
         seed,
         method: Method::Gi,
         pulses_per_pattern: 1,
+        repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
         bins: default_bins(),
         image_size: 64,
         timing: SimTiming::Fast,

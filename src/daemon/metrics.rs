@@ -1,0 +1,170 @@
+//! `GET /metrics`: Prometheus text exposition of what an operator watches on a rig — runs by
+//! state, patterns acquired, device errors by kind, request latencies.
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::middleware::Next;
+use axum::response::Response;
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
+use prometheus_client::registry::Registry;
+use std::time::Instant;
+
+/// Label of the per-state run gauge and counter.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct StateLabel {
+    /// The run state (`succeeded`, `failed`, …).
+    pub state: String,
+}
+
+/// Labels of a device error.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct DeviceErrorLabel {
+    /// `dmd`, `pulser`, `detector`, `storage`, `engine`, `interlock`.
+    pub device: String,
+    /// The error kind (`timeout`, `disconnected`, `protocol`, …).
+    pub kind: String,
+}
+
+/// Labels of a request latency sample.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct RequestLabel {
+    /// HTTP method.
+    pub method: String,
+    /// The route template (`/v1/runs/{id}`), never the raw path, so ids do not explode the
+    /// number of series.
+    pub route: String,
+    /// Status code.
+    pub status: String,
+}
+
+/// The daemon's metrics and the registry they are exposed from.
+#[derive(Debug)]
+pub struct Metrics {
+    registry: Registry,
+    /// Runs in the catalogue by state, refreshed at each scrape.
+    pub runs: Family<StateLabel, Gauge>,
+    /// Runs that ended in this process, by final state.
+    pub runs_finished: Family<StateLabel, Counter>,
+    /// Histograms stored (durable) by this process.
+    pub patterns_acquired: Counter,
+    /// Device failures that ended or hit a run.
+    pub device_errors: Family<DeviceErrorLabel, Counter>,
+    /// Request latency.
+    pub request_seconds: Family<RequestLabel, Histogram>,
+    /// Safety stops and make-safes performed.
+    pub make_safe_total: Counter,
+}
+
+fn latency_histogram() -> Histogram {
+    // 100 µs to ~6.5 s: in-process answers are sub-millisecond, a stuck device shows in seconds.
+    Histogram::new(exponential_buckets(1e-4, 2.0, 17))
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        let mut registry = Registry::with_prefix("r3dcgi");
+        let runs = Family::<StateLabel, Gauge>::default();
+        let runs_finished = Family::<StateLabel, Counter>::default();
+        let patterns_acquired = Counter::default();
+        let device_errors = Family::<DeviceErrorLabel, Counter>::default();
+        let request_seconds = Family::<RequestLabel, Histogram>::new_with_constructor(
+            latency_histogram as fn() -> Histogram,
+        );
+        let make_safe_total = Counter::default();
+        registry.register("runs", "Runs in the catalogue by state", runs.clone());
+        registry.register(
+            "runs_finished",
+            "Runs that ended since the daemon started, by final state",
+            runs_finished.clone(),
+        );
+        registry.register(
+            "patterns_acquired",
+            "Histograms written to storage since the daemon started",
+            patterns_acquired.clone(),
+        );
+        registry.register(
+            "device_errors",
+            "Device errors met by runs, by device and kind",
+            device_errors.clone(),
+        );
+        registry.register(
+            "http_request_duration_seconds",
+            "Latency of HTTP requests by route and status (streams: time to the response head)",
+            request_seconds.clone(),
+        );
+        registry.register(
+            "make_safe",
+            "Make-safe operations performed (end of run, stops, shutdown)",
+            make_safe_total.clone(),
+        );
+        Self {
+            registry,
+            runs,
+            runs_finished,
+            patterns_acquired,
+            device_errors,
+            request_seconds,
+            make_safe_total,
+        }
+    }
+}
+
+impl Metrics {
+    /// Counts one device error.
+    pub fn device_error(&self, device: &str, kind: &str) {
+        self.device_errors
+            .get_or_create(&DeviceErrorLabel {
+                device: device.to_owned(),
+                kind: kind.to_owned(),
+            })
+            .inc();
+    }
+
+    /// Sets the per-state gauge from catalogue counts.
+    pub fn set_run_counts(&self, counts: &[(String, u64)]) {
+        for (state, n) in counts {
+            self.runs
+                .get_or_create(&StateLabel {
+                    state: state.clone(),
+                })
+                .set(i64::try_from(*n).unwrap_or(i64::MAX));
+        }
+    }
+
+    /// The text exposition format (OpenMetrics text, which Prometheus reads).
+    pub fn encode(&self) -> String {
+        let mut out = String::new();
+        if prometheus_client::encoding::text::encode(&mut out, &self.registry).is_err() {
+            out.clear();
+        }
+        out
+    }
+}
+
+/// Middleware: records each request's latency under its route template.
+pub async fn track(
+    State(metrics): State<std::sync::Arc<Metrics>>,
+    req: Request,
+    next: Next,
+) -> Response {
+    let started = Instant::now();
+    let method = req.method().to_string();
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".to_owned());
+    let response = next.run(req).await;
+    metrics
+        .request_seconds
+        .get_or_create(&RequestLabel {
+            method,
+            route,
+            status: response.status().as_u16().to_string(),
+        })
+        .observe(started.elapsed().as_secs_f64());
+    response
+}

@@ -1,0 +1,1088 @@
+//! The run manager: one acquisition at a time, its lifecycle in the catalogue, its raw data in
+//! checksummed chunks, its events for followers, and the one make-safe every exit path goes
+//! through.
+//!
+//! A run's task opens the rig (simulated worlds are built per run; the hardware rig persists),
+//! hands it to an engine task and waits for it. The rig sits in a shared slot while the engine
+//! uses it, so when the engine panics the slot is unlocked by the unwinding and the run task can
+//! still make the rig safe. Histograms go to storage as they arrive; a run counts a pattern done
+//! only once its chunk is on disk.
+
+use super::config::{BackendChoice, Config};
+use super::events::RunEvents;
+use super::hardware::HardwareDevices;
+use super::metrics::Metrics;
+use crate::acquire::{
+    acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunStatus, StopReason,
+};
+use crate::imaging::patterns::PatternSet;
+use crate::imaging::recon::HistogramSet;
+use crate::run::{self, Backend, PreparedRun, SimulateRequest};
+use crate::storage::{self, Catalogue, ChunkWriter, RunRecord, RunState};
+use r3dcgi_drivers::{Histogram, Rig, SafetyReport};
+use r3dcgi_sim::faults::Injection;
+use r3dcgi_sim::Scene;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+
+/// Patterns buffered before a chunk is written regardless of time.
+pub const CHUNK_MAX_PATTERNS: usize = 1024;
+/// Longest a histogram waits in memory before its chunk is written: what a crash may lose and
+/// how stale the reported progress may be.
+pub const CHUNK_MAX_AGE: Duration = Duration::from_millis(250);
+/// How long a safety stop waits for the engine to abort and make the rig safe before it answers
+/// anyway (make-safe itself has a 2 s deadline per device).
+pub const SAFETY_STOP_WAIT: Duration = Duration::from_secs(10);
+/// How long a cancel waits for the run to end before answering 202 with the run still stopping.
+pub const CANCEL_WAIT: Duration = Duration::from_secs(5);
+/// How long shutdown waits for the active run to stop and its results to be written.
+pub const SHUTDOWN_WAIT: Duration = Duration::from_secs(30);
+
+/// Why a run could not be created.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// Another run is queued or running.
+    #[error("the instrument is busy with run {active}")]
+    Busy {
+        /// The active run.
+        active: String,
+    },
+    /// The interlock does not permit emission.
+    #[error("{0}")]
+    Interlock(String),
+    /// A device of the hardware backend is not connected.
+    #[error("{0}")]
+    Unavailable(String),
+    /// The daemon is shutting down.
+    #[error("the daemon is shutting down")]
+    ShuttingDown,
+    /// The catalogue or the run folder failed.
+    #[error(transparent)]
+    Storage(#[from] storage::StorageError),
+    /// Writing the run folder failed.
+    #[error("{0}")]
+    Folder(String),
+}
+
+/// A validated run, ready to start.
+pub struct RunPlan {
+    /// The normalised request, as recorded.
+    pub request: serde_json::Value,
+    /// The resolved run.
+    pub prepared: PreparedRun,
+    /// Faults for the emulated backend.
+    pub faults: Vec<Injection>,
+    /// The client's idempotency key.
+    pub idempotency_key: Option<String>,
+}
+
+/// Progress of a run.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Progress {
+    /// Patterns whose histograms are stored.
+    pub done: u64,
+    /// Patterns planned.
+    pub total: u64,
+    /// Estimated seconds to completion, from the rate so far (null before the first pattern or
+    /// once finished).
+    pub eta_s: Option<f64>,
+}
+
+/// A run as the API shows it.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct RunView {
+    /// The run id.
+    pub id: String,
+    /// `queued`, `running`, `succeeded`, `failed`, `cancelled` or `interrupted`.
+    #[schema(value_type = String)]
+    pub state: RunState,
+    /// When the run was created, Unix seconds.
+    pub created_unix_s: f64,
+    /// When it started, Unix seconds.
+    pub started_unix_s: Option<f64>,
+    /// When it ended, Unix seconds.
+    pub finished_unix_s: Option<f64>,
+    /// When its first histogram was stored, Unix seconds.
+    pub first_pattern_unix_s: Option<f64>,
+    /// Progress.
+    pub progress: Progress,
+    /// The request as posted (normalised).
+    #[schema(value_type = Object)]
+    pub request: serde_json::Value,
+    /// The failure, if any (device, operation, kind, message, pattern).
+    #[schema(value_type = Option<Object>)]
+    pub error: Option<serde_json::Value>,
+    /// When finished: the same summary `r3dcgi simulate` writes.
+    #[schema(value_type = Option<Object>)]
+    pub summary: Option<serde_json::Value>,
+}
+
+impl RunView {
+    /// The view of a catalogue record, now.
+    pub fn from_record(rec: &RunRecord) -> Self {
+        let eta_s = match (rec.state, rec.started_unix_s) {
+            (RunState::Running, Some(started)) if rec.patterns_done > 0 => {
+                let elapsed = (storage::now_unix_s() - started).max(0.0);
+                let rate = rec.patterns_done as f64 / elapsed.max(1e-9);
+                Some(rec.patterns_total.saturating_sub(rec.patterns_done) as f64 / rate)
+            }
+            _ => None,
+        };
+        Self {
+            id: rec.id.clone(),
+            state: rec.state,
+            created_unix_s: rec.created_unix_s,
+            started_unix_s: rec.started_unix_s,
+            finished_unix_s: rec.finished_unix_s,
+            first_pattern_unix_s: rec.first_pattern_unix_s,
+            progress: Progress {
+                done: rec.patterns_done,
+                total: rec.patterns_total,
+                eta_s,
+            },
+            request: rec.request.clone(),
+            error: rec.error.clone(),
+            summary: rec.summary.clone(),
+        }
+    }
+}
+
+/// What a safety stop did.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct SafetyStopReport {
+    /// The run that was stopped (and failed), if one was active.
+    pub stopped_run: Option<String>,
+    /// Whether the pulser confirmed it is disarmed (true when no device can emit: no rig open).
+    pub laser_disarmed: bool,
+    /// Whether the DMD confirmed it is parked (true when no DMD is open).
+    pub dmd_parked: bool,
+    /// Failures met on the way.
+    pub errors: Vec<String>,
+    /// Time from the request to the rig being safe, s.
+    pub latency_s: f64,
+    /// What was made safe: `run` (the active run's rig), `idle-rig` (the hardware rig with no
+    /// run) or `nothing-open` (simulated backends keep no rig between runs).
+    pub scope: String,
+}
+
+/// The live part of the active run: what the preview reconstructs from.
+struct LiveRun {
+    prepared: Arc<PreparedRun>,
+    data: Mutex<LiveData>,
+    preview: Mutex<Option<usize>>,
+}
+
+struct LiveData {
+    patterns: PatternSet,
+    counts: Vec<u32>,
+    saturated: Vec<bool>,
+}
+
+#[derive(Clone)]
+struct ActiveRun {
+    id: String,
+    control: Arc<RunControl>,
+    live: Arc<LiveRun>,
+    finished: watch::Receiver<Option<SafetyReport>>,
+}
+
+struct Inner {
+    config: Config,
+    runs_dir: PathBuf,
+    catalogue: Catalogue,
+    metrics: Arc<Metrics>,
+    hardware: Option<HardwareDevices>,
+    rig_slot: Arc<tokio::sync::Mutex<Option<Rig>>>,
+    active: Mutex<Option<ActiveRun>>,
+    events: Mutex<HashMap<String, Arc<RunEvents>>>,
+    scene: RwLock<Arc<Scene>>,
+    shutting_down: watch::Sender<bool>,
+    create_lock: tokio::sync::Mutex<()>,
+}
+
+/// The run manager; cheap to clone.
+#[derive(Clone)]
+pub struct RunManager {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for RunManager {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunManager")
+            .field("runs_dir", &self.inner.runs_dir)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The file the simulator's scene is kept in, so a `PUT /v1/sim/scene` survives a restart.
+const SCENE_FILE: &str = "sim-scene.json";
+
+impl RunManager {
+    /// Opens the catalogue in `config.data_dir`, recovers runs a previous process left
+    /// unfinished (they become `interrupted`, their stored histograms turned into the usual run
+    /// files), and starts the hardware supervisors when the backend is `hardware`. Needs a tokio
+    /// runtime.
+    pub fn open(config: &Config, metrics: Arc<Metrics>) -> Result<Self, storage::StorageError> {
+        let runs_dir = config.data_dir.join("runs");
+        std::fs::create_dir_all(&runs_dir).map_err(|e| storage::StorageError::Io {
+            path: runs_dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let catalogue = Catalogue::open(&config.data_dir.join("catalogue.sqlite"))?;
+        let recovered = catalogue.mark_unfinished_interrupted(storage::now_unix_s())?;
+        for id in &recovered {
+            let dir = runs_dir.join(id);
+            match recover_folder(&dir) {
+                Ok(summary) => {
+                    let summary = serde_json::to_value(&summary).ok();
+                    let _ = catalogue.finish(
+                        id,
+                        RunState::Interrupted,
+                        None,
+                        summary.as_ref(),
+                        storage::now_unix_s(),
+                    );
+                    tracing::warn!(run = %id, "run was left unfinished by the previous process: marked interrupted, its stored histograms kept");
+                }
+                Err(e) => {
+                    tracing::warn!(run = %id, "run was left unfinished; its data could not be recovered: {e}");
+                }
+            }
+        }
+        let scene = load_scene_file(&config.data_dir).unwrap_or_else(|| {
+            Scene::builtin("paper").unwrap_or_else(|_| Scene {
+                name: "empty".into(),
+                targets: Vec::new(),
+                laser: Default::default(),
+                receiver: Default::default(),
+                detector: Default::default(),
+            })
+        });
+        let hardware = (config.backend == BackendChoice::Hardware)
+            .then(|| HardwareDevices::start(&config.devices));
+        let (shutting_down, _) = watch::channel(false);
+        Ok(Self {
+            inner: Arc::new(Inner {
+                config: config.clone(),
+                runs_dir,
+                catalogue,
+                metrics,
+                hardware,
+                rig_slot: Arc::new(tokio::sync::Mutex::new(None)),
+                active: Mutex::new(None),
+                events: Mutex::new(HashMap::new()),
+                scene: RwLock::new(Arc::new(scene)),
+                shutting_down,
+                create_lock: tokio::sync::Mutex::new(()),
+            }),
+        })
+    }
+
+    /// The catalogue.
+    pub fn catalogue(&self) -> &Catalogue {
+        &self.inner.catalogue
+    }
+
+    /// The hardware devices, on the hardware backend.
+    pub fn hardware(&self) -> Option<&HardwareDevices> {
+        self.inner.hardware.as_ref()
+    }
+
+    /// The folder of run `id`.
+    pub fn run_dir(&self, id: &str) -> PathBuf {
+        self.inner.runs_dir.join(id)
+    }
+
+    /// The scene the simulator measures.
+    pub fn scene(&self) -> Arc<Scene> {
+        match self.inner.scene.read() {
+            Ok(s) => s.clone(),
+            Err(p) => p.into_inner().clone(),
+        }
+    }
+
+    /// Replaces the simulator's scene (kept in the data directory for the next start). Runs
+    /// already started keep the scene they started with.
+    pub fn set_scene(&self, scene: Scene) -> Result<(), String> {
+        let path = self.inner.config.data_dir.join(SCENE_FILE);
+        let tmp = path.with_extension("json.tmp");
+        let text = serde_json::to_string_pretty(&scene.to_json()).map_err(|e| e.to_string())?;
+        std::fs::write(&tmp, text)
+            .and_then(|()| std::fs::rename(&tmp, &path))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        match self.inner.scene.write() {
+            Ok(mut s) => *s = Arc::new(scene),
+            Err(p) => *p.into_inner() = Arc::new(scene),
+        }
+        Ok(())
+    }
+
+    /// The id of the queued or running run, if any.
+    pub fn active_id(&self) -> Option<String> {
+        self.active().map(|a| a.id)
+    }
+
+    fn active(&self) -> Option<ActiveRun> {
+        match self.inner.active.lock() {
+            Ok(a) => a.clone(),
+            Err(p) => p.into_inner().clone(),
+        }
+    }
+
+    fn set_active(&self, run: Option<ActiveRun>) {
+        match self.inner.active.lock() {
+            Ok(mut a) => *a = run,
+            Err(p) => *p.into_inner() = run,
+        }
+    }
+
+    /// Whether the interlock permits emission now; `Err` says why not.
+    pub fn interlock_permits(&self) -> Result<(), String> {
+        interlock_check(&self.inner.config)
+    }
+
+    /// The event log of run `id`, created on first use.
+    pub fn events(&self, id: &str) -> Arc<RunEvents> {
+        let mut map = match self.inner.events.lock() {
+            Ok(m) => m,
+            Err(p) => p.into_inner(),
+        };
+        // Finished runs' logs are dropped once many accumulate; followers of those get a
+        // snapshot from the catalogue instead.
+        if map.len() > 64 {
+            let active = self.active_id();
+            map.retain(|k, v| Some(k) == active.as_ref() || !v.is_finished());
+        }
+        map.entry(id.to_owned())
+            .or_insert_with(|| Arc::new(RunEvents::new()))
+            .clone()
+    }
+
+    /// The run's current view, from the catalogue.
+    pub fn view(&self, id: &str) -> Result<Option<RunView>, storage::StorageError> {
+        Ok(self
+            .inner
+            .catalogue
+            .get(id)?
+            .map(|r| RunView::from_record(&r)))
+    }
+
+    /// A receiver that turns `true` when the daemon starts shutting down (event streams end).
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.inner.shutting_down.subscribe()
+    }
+
+    /// Creates and starts a run. Refused while another is active, while the interlock forbids
+    /// emission, and on the hardware backend while a device is disconnected.
+    pub async fn start(&self, plan: RunPlan) -> Result<RunView, StartError> {
+        let _guard = self.inner.create_lock.lock().await;
+        if *self.inner.shutting_down.borrow() {
+            return Err(StartError::ShuttingDown);
+        }
+        if let Some(active) = self.active_id() {
+            return Err(StartError::Busy { active });
+        }
+        self.interlock_permits().map_err(StartError::Interlock)?;
+        if let Some(hw) = &self.inner.hardware {
+            if !hw.all_connected() {
+                let down: Vec<String> = hw
+                    .status()
+                    .into_iter()
+                    .filter(|d| d.state != "connected")
+                    .map(|d| {
+                        format!(
+                            "{} ({}): {}",
+                            d.role,
+                            d.selector,
+                            d.last_error.unwrap_or_else(|| d.state.clone())
+                        )
+                    })
+                    .collect();
+                return Err(StartError::Unavailable(format!(
+                    "devices not connected: {}",
+                    down.join("; ")
+                )));
+            }
+        }
+        let id = storage::new_run_id();
+        let dir = self.run_dir(&id);
+        let mut prepared = plan.prepared;
+        prepared.spec.daemon = Some(serde_json::json!({
+            "run_id": id,
+            "request": plan.request,
+            "config": config_snapshot(&self.inner.config),
+        }));
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| StartError::Folder(format!("{}: {e}", dir.display())))?;
+        let writer = ChunkWriter::create(
+            &dir,
+            prepared.layout.len(),
+            prepared.plan.bins.bins as usize,
+        )?;
+        let now = storage::now_unix_s();
+        let record = RunRecord {
+            id: id.clone(),
+            state: RunState::Queued,
+            created_unix_s: now,
+            started_unix_s: None,
+            finished_unix_s: None,
+            request: plan.request.clone(),
+            idempotency_key: plan.idempotency_key.clone(),
+            request_digest: Some(request_digest(&plan.request)),
+            patterns_done: 0,
+            patterns_total: prepared.plan.patterns as u64,
+            error: None,
+            summary: None,
+            first_pattern_unix_s: None,
+        };
+        self.inner.catalogue.insert(&record)?;
+        let prepared = Arc::new(prepared);
+        let control = RunControl::new();
+        let (done_tx, done_rx) = watch::channel(None);
+        let live = Arc::new(LiveRun {
+            prepared: prepared.clone(),
+            data: Mutex::new(LiveData {
+                patterns: PatternSet::new(prepared.layout.len()),
+                counts: Vec::new(),
+                saturated: Vec::new(),
+            }),
+            preview: Mutex::new(None),
+        });
+        self.set_active(Some(ActiveRun {
+            id: id.clone(),
+            control: control.clone(),
+            live: live.clone(),
+            finished: done_rx,
+        }));
+        let view = RunView::from_record(&record);
+        self.events(&id)
+            .publish("state", state_payload(&view), false);
+        let manager = self.clone();
+        let faults = plan.faults;
+        tokio::spawn(async move {
+            manager
+                .run_task(id, prepared, faults, control, live, writer, done_tx)
+                .await;
+        });
+        Ok(view)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    async fn run_task(
+        self,
+        id: String,
+        prepared: Arc<PreparedRun>,
+        faults: Vec<Injection>,
+        control: Arc<RunControl>,
+        live: Arc<LiveRun>,
+        writer: ChunkWriter,
+        done: watch::Sender<Option<SafetyReport>>,
+    ) {
+        let started = Instant::now();
+        let dir = self.run_dir(&id);
+        let events = self.events(&id);
+        let now = storage::now_unix_s();
+        if let Err(e) = self.inner.catalogue.set_state(&id, RunState::Running, now) {
+            tracing::error!(run = %id, "catalogue: {e}");
+        }
+        self.publish_state(&id, &events, false);
+        tracing::info!(run = %id, patterns = prepared.plan.patterns, "run started");
+
+        // The rig: built for this run on the simulated backends, the persistent one on hardware.
+        let backend = self.inner.config.backend;
+        let mut emulated = None;
+        let rig = match backend {
+            BackendChoice::Sim | BackendChoice::Emulated => {
+                let b = if backend == BackendChoice::Sim {
+                    Backend::Sim
+                } else {
+                    Backend::Emulated
+                };
+                match run::open_sim_rig(&prepared, b, &faults).await {
+                    Ok((rig, e)) => {
+                        emulated = e;
+                        Ok(Some(rig))
+                    }
+                    Err(e) => Err(e.to_string()),
+                }
+            }
+            BackendChoice::Hardware => match &self.inner.hardware {
+                Some(hw) => hw.rig().map(Some),
+                None => Err("hardware backend without devices".to_owned()),
+            },
+        };
+        let rig = match rig {
+            Ok(r) => r,
+            Err(message) => {
+                let error = RunError {
+                    device: "rig".into(),
+                    operation: "open".into(),
+                    kind: "unavailable".into(),
+                    message,
+                    pattern: None,
+                };
+                self.inner.metrics.device_error("rig", "unavailable");
+                let safety = SafetyReport {
+                    laser_disarmed: true,
+                    dmd_parked: true,
+                    at_unix_s: storage::now_unix_s(),
+                    errors: vec!["no rig was opened".into()],
+                };
+                self.finish_run(&id, &events, RunState::Failed, Some(&error), None);
+                let _ = done.send(Some(safety));
+                self.set_active(None);
+                return;
+            }
+        };
+        {
+            let mut slot = self.inner.rig_slot.lock().await;
+            if let Some(r) = rig {
+                *slot = Some(r);
+            }
+            if let Some(r) = slot.as_ref() {
+                // The spec records every device's self-description at the start of the run.
+                let mut spec = prepared.spec.clone();
+                spec.devices = serde_json::to_value(r.describe()).unwrap_or_default();
+                if let Err(e) = write_json_atomic(&dir.join("spec.json"), &spec) {
+                    tracing::error!(run = %id, "{e}");
+                }
+            }
+        }
+
+        let sink = DaemonSink {
+            manager: self.clone(),
+            id: id.clone(),
+            events: events.clone(),
+            live: live.clone(),
+            writer,
+            total: prepared.plan.patterns as u64,
+            last_flush: Instant::now(),
+        };
+        let slot = self.inner.rig_slot.clone();
+        let config = self.inner.config.clone();
+        let engine_prepared = prepared.clone();
+        let engine_control = control.clone();
+        let t_acq = Instant::now();
+        let engine = tokio::spawn(async move {
+            let mut sink = sink;
+            let mut guard = slot.lock_owned().await;
+            let Some(rig) = guard.as_mut() else {
+                return Err("the rig slot is empty".to_owned());
+            };
+            let permit = move || interlock_check(&config);
+            let outcome = acquire_with(
+                rig,
+                &engine_prepared.layout,
+                &engine_prepared.plan,
+                &engine_control,
+                &mut sink,
+                &permit,
+            )
+            .await;
+            let flushed = sink.flush();
+            Ok((outcome, flushed))
+        });
+        let joined = engine.await;
+        let simulate_s = t_acq.elapsed().as_secs_f64();
+        self.inner.metrics.make_safe_total.inc();
+        let (outcome, storage_error) = match joined {
+            Ok(Ok((outcome, flushed))) => (outcome, flushed.err()),
+            Ok(Err(message)) => (self.engine_failed(&dir, &prepared, message).await, None),
+            Err(join) => {
+                let message = if join.is_panic() {
+                    "the acquisition engine panicked (a bug): the rig was made safe and the stored histograms kept".to_owned()
+                } else {
+                    "the acquisition engine was aborted".to_owned()
+                };
+                tracing::error!(run = %id, "{message}");
+                (self.engine_failed(&dir, &prepared, message).await, None)
+            }
+        };
+        // Simulated rigs (and their emulators) live for one run; the hardware rig stays.
+        if backend != BackendChoice::Hardware {
+            let taken = self.inner.rig_slot.lock().await.take();
+            drop(taken);
+            drop(emulated);
+        }
+        let mut outcome = outcome;
+        if let Some(e) = storage_error {
+            if outcome.error.is_none() {
+                outcome.status = RunStatus::Failed;
+                outcome.error = Some(e);
+            }
+        }
+        if let Some(e) = &outcome.error {
+            self.inner.metrics.device_error(&e.device, &e.kind);
+        }
+        let safety = outcome.safety.clone();
+        // Results are CPU work and file I/O: off the async threads.
+        let results_dir = dir.clone();
+        let results_prepared = prepared.clone();
+        let written = tokio::task::spawn_blocking(move || {
+            let summary = run::write_results(
+                &results_dir,
+                &results_prepared,
+                &outcome,
+                simulate_s,
+                started,
+            );
+            (outcome, summary)
+        })
+        .await;
+        let (state, error, summary) = match written {
+            Ok((outcome, Ok(summary))) => (
+                state_of(outcome.status),
+                outcome.error.clone(),
+                serde_json::to_value(&summary).ok(),
+            ),
+            Ok((outcome, Err(e))) => (
+                RunState::Failed,
+                Some(outcome.error.clone().unwrap_or(RunError {
+                    device: "storage".into(),
+                    operation: "write_results".into(),
+                    kind: e.kind().into(),
+                    message: e.to_string(),
+                    pattern: None,
+                })),
+                None,
+            ),
+            Err(_) => (
+                RunState::Failed,
+                Some(RunError {
+                    device: "engine".into(),
+                    operation: "write_results".into(),
+                    kind: "panic".into(),
+                    message: "writing the results panicked (a bug); the stored histograms are kept"
+                        .into(),
+                    pattern: None,
+                }),
+                None,
+            ),
+        };
+        drop(live);
+        self.finish_run(&id, &events, state, error.as_ref(), summary.as_ref());
+        tracing::info!(run = %id, state = state.as_str(), "run ended");
+        let _ = done.send(Some(safety));
+        self.set_active(None);
+    }
+
+    /// After an engine failure that left no outcome: make the rig safe and recover what storage
+    /// holds.
+    async fn engine_failed(
+        &self,
+        dir: &Path,
+        prepared: &PreparedRun,
+        message: String,
+    ) -> AcquisitionOutcome {
+        let safety = self.make_safe_slot().await;
+        let mut patterns = PatternSet::new(prepared.layout.len());
+        let mut histograms = Vec::new();
+        if let Ok(read) = storage::read_chunks(dir) {
+            let words = read.cells.div_ceil(64);
+            for m in 0..read.patterns {
+                patterns.push_words(&read.pattern_words[m * words..(m + 1) * words]);
+                histograms.push(Histogram {
+                    pattern: m as u64,
+                    counts: read.counts[m * read.bins..(m + 1) * read.bins].to_vec(),
+                    saturated: read.saturated.get(m).copied().unwrap_or(false),
+                });
+            }
+        }
+        AcquisitionOutcome {
+            status: RunStatus::Failed,
+            patterns,
+            histograms,
+            error: Some(RunError {
+                device: "engine".into(),
+                operation: "acquire".into(),
+                kind: "panic".into(),
+                message,
+                pattern: None,
+            }),
+            safety,
+        }
+    }
+
+    async fn make_safe_slot(&self) -> SafetyReport {
+        match tokio::time::timeout(SAFETY_STOP_WAIT, self.inner.rig_slot.lock()).await {
+            Ok(mut slot) => match slot.as_mut() {
+                Some(rig) => rig.make_safe().await,
+                None => SafetyReport {
+                    laser_disarmed: true,
+                    dmd_parked: true,
+                    at_unix_s: storage::now_unix_s(),
+                    errors: Vec::new(),
+                },
+            },
+            Err(_) => SafetyReport {
+                laser_disarmed: false,
+                dmd_parked: false,
+                at_unix_s: storage::now_unix_s(),
+                errors: vec!["the rig stayed locked: make-safe could not run".into()],
+            },
+        }
+    }
+
+    fn finish_run(
+        &self,
+        id: &str,
+        events: &RunEvents,
+        state: RunState,
+        error: Option<&RunError>,
+        summary: Option<&serde_json::Value>,
+    ) {
+        let error = error.and_then(|e| serde_json::to_value(e).ok());
+        if let Err(e) =
+            self.inner
+                .catalogue
+                .finish(id, state, error.as_ref(), summary, storage::now_unix_s())
+        {
+            tracing::error!(run = %id, "catalogue: {e}");
+        }
+        self.inner
+            .metrics
+            .runs_finished
+            .get_or_create(&super::metrics::StateLabel {
+                state: state.as_str().to_owned(),
+            })
+            .inc();
+        self.publish_state(id, events, true);
+    }
+
+    fn publish_state(&self, id: &str, events: &RunEvents, terminal: bool) {
+        if let Ok(Some(view)) = self.view(id) {
+            events.publish("state", state_payload(&view), terminal);
+        }
+    }
+
+    /// Asks the active run `id` to stop as cancelled and waits (bounded) for it to end.
+    /// `Ok(None)`: no such active run.
+    pub async fn cancel(&self, id: &str) -> Option<RunView> {
+        let active = self.active().filter(|a| a.id == id)?;
+        active.control.stop(StopReason::Cancel);
+        let mut finished = active.finished.clone();
+        let _ = tokio::time::timeout(CANCEL_WAIT, finished.wait_for(|s| s.is_some())).await;
+        self.view(id).ok().flatten()
+    }
+
+    /// Makes the rig safe now: the active run is aborted and fails; with no run, the idle
+    /// hardware rig is disarmed and parked. Never refused.
+    pub async fn safety_stop(&self) -> SafetyStopReport {
+        let t = Instant::now();
+        self.inner.metrics.make_safe_total.inc();
+        if let Some(active) = self.active() {
+            active.control.stop(StopReason::SafetyStop);
+            let mut finished = active.finished.clone();
+            let report: Option<SafetyReport> = {
+                let waited =
+                    tokio::time::timeout(SAFETY_STOP_WAIT, finished.wait_for(|s| s.is_some()))
+                        .await;
+                match waited {
+                    Ok(Ok(r)) => r.clone(),
+                    _ => None,
+                }
+            };
+            // The engine made the rig safe as it stopped; on timeout, try directly.
+            let report = match report {
+                Some(r) => r,
+                None => self.make_safe_slot().await,
+            };
+            return SafetyStopReport {
+                stopped_run: Some(active.id),
+                laser_disarmed: report.laser_disarmed,
+                dmd_parked: report.dmd_parked,
+                errors: report.errors,
+                latency_s: t.elapsed().as_secs_f64(),
+                scope: "run".into(),
+            };
+        }
+        let has_rig = self.inner.rig_slot.lock().await.is_some();
+        let report = self.make_safe_slot().await;
+        SafetyStopReport {
+            stopped_run: None,
+            laser_disarmed: report.laser_disarmed,
+            dmd_parked: report.dmd_parked,
+            errors: report.errors,
+            latency_s: t.elapsed().as_secs_f64(),
+            scope: if has_rig { "idle-rig" } else { "nothing-open" }.into(),
+        }
+    }
+
+    /// Shutdown: no new runs, the active run is interrupted and made safe, its results written,
+    /// then the idle rig is made safe and the supervisors stopped. Bounded by [`SHUTDOWN_WAIT`].
+    pub async fn shutdown(&self) {
+        let _ = self.inner.shutting_down.send(true);
+        if let Some(active) = self.active() {
+            tracing::info!(run = %active.id, "shutting down: interrupting the active run");
+            active.control.stop(StopReason::Shutdown);
+            let mut finished = active.finished.clone();
+            if tokio::time::timeout(SHUTDOWN_WAIT, finished.wait_for(|s| s.is_some()))
+                .await
+                .is_err()
+            {
+                tracing::error!(run = %active.id, "the run did not stop within {} s", SHUTDOWN_WAIT.as_secs());
+            }
+        }
+        let report = self.make_safe_slot().await;
+        tracing::info!(
+            laser_disarmed = report.laser_disarmed,
+            dmd_parked = report.dmd_parked,
+            "shutdown make-safe"
+        );
+        if let Some(hw) = &self.inner.hardware {
+            hw.shutdown();
+        }
+    }
+
+    /// The live preview of the active run `id`: the depth map reconstructed from the histograms
+    /// stored so far, written to `preview.png` in its folder (recomputed only when new patterns
+    /// arrived). `None`: `id` is not the active run.
+    pub async fn preview(&self, id: &str) -> Option<Result<PathBuf, String>> {
+        let active = self.active().filter(|a| a.id == id)?;
+        let dir = self.run_dir(id);
+        let live = active.live.clone();
+        let out = tokio::task::spawn_blocking(move || live_preview(&dir, &live)).await;
+        Some(out.unwrap_or_else(|_| Err("the preview computation panicked".into())))
+    }
+
+    /// Counts in the catalogue by state, for `/metrics`.
+    pub fn refresh_metrics(&self) {
+        if let Ok(counts) = self.inner.catalogue.count_by_state() {
+            let counts: Vec<(String, u64)> = counts
+                .into_iter()
+                .map(|(s, n)| (s.as_str().to_owned(), n))
+                .collect();
+            self.inner.metrics.set_run_counts(&counts);
+        }
+    }
+}
+
+fn live_preview(dir: &Path, live: &LiveRun) -> Result<PathBuf, String> {
+    let path = dir.join("preview.png");
+    let (patterns, histograms) = {
+        let data = match live.data.lock() {
+            Ok(d) => d,
+            Err(p) => p.into_inner(),
+        };
+        let mut cached = match live.preview.lock() {
+            Ok(c) => c,
+            Err(p) => p.into_inner(),
+        };
+        if *cached == Some(data.patterns.len()) && path.is_file() {
+            return Ok(path);
+        }
+        *cached = Some(data.patterns.len());
+        let bins = live.prepared.plan.bins.bins as usize;
+        (
+            data.patterns.clone(),
+            HistogramSet {
+                bins,
+                counts: data.counts.clone(),
+                saturated: data.saturated.clone(),
+            },
+        )
+    };
+    run::write_preview(&path, &live.prepared, &patterns, &histograms).map_err(|e| e.to_string())?;
+    Ok(path)
+}
+
+/// Where the sink keeps the run's chunk file and live data up to date.
+struct DaemonSink {
+    manager: RunManager,
+    id: String,
+    events: Arc<RunEvents>,
+    live: Arc<LiveRun>,
+    writer: ChunkWriter,
+    total: u64,
+    last_flush: Instant,
+}
+
+impl DaemonSink {
+    fn flush(&mut self) -> Result<(), RunError> {
+        if self.writer.pending() == 0 {
+            return Ok(());
+        }
+        let before = self.writer.durable();
+        let durable = self.writer.flush().map_err(|e| RunError {
+            device: "storage".into(),
+            operation: "write_chunk".into(),
+            kind: e.kind().into(),
+            message: e.to_string(),
+            pattern: Some(before),
+        })?;
+        self.last_flush = Instant::now();
+        self.manager
+            .inner
+            .metrics
+            .patterns_acquired
+            .inc_by(durable.saturating_sub(before));
+        let _ = self.manager.inner.catalogue.set_progress(
+            &self.id,
+            durable,
+            self.total,
+            storage::now_unix_s(),
+        );
+        if let Ok(Some(view)) = self.manager.view(&self.id) {
+            self.events.publish(
+                "progress",
+                serde_json::to_value(&view.progress).unwrap_or_default(),
+                false,
+            );
+        }
+        Ok(())
+    }
+}
+
+impl PatternSink for DaemonSink {
+    fn pattern(&mut self, _m: usize, bits: &[u64], h: &Histogram) -> Result<(), RunError> {
+        self.writer
+            .append(bits, &h.counts, h.saturated)
+            .map_err(|e| RunError {
+                device: "storage".into(),
+                operation: "append".into(),
+                kind: e.kind().into(),
+                message: e.to_string(),
+                pattern: Some(h.pattern),
+            })?;
+        {
+            let mut data = match self.live.data.lock() {
+                Ok(d) => d,
+                Err(p) => p.into_inner(),
+            };
+            data.patterns.push_words(bits);
+            data.counts.extend_from_slice(&h.counts);
+            data.saturated.push(h.saturated);
+        }
+        if self.writer.pending() >= CHUNK_MAX_PATTERNS || self.last_flush.elapsed() >= CHUNK_MAX_AGE
+        {
+            // A synchronous fsync inside the engine: a few milliseconds every quarter second,
+            // and the pattern must not count as done before it is on disk.
+            self.flush()?;
+        }
+        Ok(())
+    }
+}
+
+fn state_of(status: RunStatus) -> RunState {
+    match status {
+        RunStatus::Succeeded => RunState::Succeeded,
+        RunStatus::Failed => RunState::Failed,
+        RunStatus::Interrupted => RunState::Interrupted,
+        RunStatus::Cancelled => RunState::Cancelled,
+    }
+}
+
+fn state_payload(view: &RunView) -> serde_json::Value {
+    serde_json::json!({
+        "id": view.id,
+        "state": view.state,
+        "progress": view.progress,
+        "error": view.error,
+    })
+}
+
+/// The interlock: the config flag, then the input file if one is configured.
+fn interlock_check(config: &Config) -> Result<(), String> {
+    if !config.safety.emission_permitted_for(config.backend) {
+        return Err("emission is not permitted: safety.emission_permitted is false".into());
+    }
+    if let Some(input) = &config.safety.interlock_input {
+        match std::fs::read_to_string(input) {
+            Ok(text) if text.trim() == "1" => {}
+            Ok(text) => {
+                return Err(format!(
+                    "the interlock input {} reads `{}`, not 1: emission is not permitted",
+                    input.display(),
+                    text.trim()
+                ))
+            }
+            Err(e) => {
+                return Err(format!(
+                    "the interlock input {} cannot be read ({e}): emission is not permitted",
+                    input.display()
+                ))
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The config as recorded in `spec.json`: everything but the tokens.
+fn config_snapshot(config: &Config) -> serde_json::Value {
+    serde_json::json!({
+        "bind": config.bind.to_string(),
+        "data_dir": config.data_dir.display().to_string(),
+        "backend": config.backend.as_str(),
+        "sim_timing": config.sim_timing,
+        "max_body_bytes": config.max_body_bytes,
+        "laser": {
+            "max_repetition_rate_hz": config.laser.max_repetition_rate_hz,
+            "max_pulses_per_pattern": config.laser.max_pulses_per_pattern,
+            "max_pulse_energy_j": config.laser.max_pulse_energy_j,
+        },
+        "layouts": {"max_cells": config.layouts.max_cells},
+        "auth": {"tokens": config.auth.tokens.len(), "open_reads": config.auth.open_reads},
+        "safety": {
+            "emission_permitted": config.safety.emission_permitted_for(config.backend),
+            "interlock_input": config.safety.interlock_input.as_ref().map(|p| p.display().to_string()),
+        },
+        "devices": {
+            "dmd": config.devices.dmd.as_ref().map(|d| &d.selector),
+            "pulser": config.devices.pulser.as_ref().map(|d| &d.selector),
+            "detector": config.devices.detector.as_ref().map(|d| &d.selector),
+        },
+    })
+}
+
+/// A stable digest of a normalised request, so a reused idempotency key with another body is
+/// recognised.
+pub fn request_digest(request: &serde_json::Value) -> String {
+    format!("{:08x}", crc32fast::hash(request.to_string().as_bytes()))
+}
+
+fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text + "\n")
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn load_scene_file(data_dir: &Path) -> Option<Scene> {
+    let path = data_dir.join(SCENE_FILE);
+    let text = std::fs::read_to_string(&path).ok()?;
+    match Scene::from_json_str(&text, data_dir, "stored") {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::warn!("{}: {e}; using the paper scene", path.display());
+            None
+        }
+    }
+}
+
+/// Turns a folder a crashed process left behind into a readable run folder: the histograms of
+/// every complete chunk become `patterns.npy`/`histograms.npy`, then the results are computed.
+pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
+    run::materialize_chunks(dir).map_err(|e| e.to_string())?;
+    run::reconstruct_folder(dir, None, None).map_err(|e| e.to_string())
+}
+
+/// Converts a simulate-style request into the plan of a run, as the API does.
+pub fn plan_from_request(
+    req: &SimulateRequest,
+    scene: Scene,
+    request: serde_json::Value,
+    idempotency_key: Option<String>,
+) -> Result<RunPlan, crate::Error> {
+    let prepared = run::prepare(req, scene)?;
+    Ok(RunPlan {
+        request,
+        prepared,
+        faults: req.faults.clone(),
+        idempotency_key,
+    })
+}

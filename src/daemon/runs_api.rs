@@ -1,0 +1,1062 @@
+//! REST v1 of runs, results, safety, the simulated scene and metrics.
+
+use super::config::BackendChoice;
+use super::events::{RunEvent, Subscription};
+use super::problem::{ApiError, FieldError, Problem};
+use super::runs::{plan_from_request, request_digest, RunView, SafetyStopReport, StartError};
+use super::AppState;
+use crate::imaging::layout::LayoutSpec;
+use crate::imaging::recon::Method;
+use crate::run::{Backend, SimulateRequest, DEFAULT_IMAGE_SIZE};
+use crate::storage::{self, RunState};
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use r3dcgi_drivers::BinSettings;
+use r3dcgi_sim::faults::Injection;
+use r3dcgi_sim::Scene;
+use serde::{Deserialize, Serialize};
+use std::convert::Infallible;
+use std::time::Duration;
+use utoipa::{IntoParams, ToSchema};
+
+/// Interval of SSE keep-alive comments: below the idle timeouts of common proxies.
+pub const SSE_KEEP_ALIVE: Duration = Duration::from_secs(15);
+/// Longest accepted `Idempotency-Key`.
+pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
+/// Most runs one `GET /v1/runs` returns.
+pub const MAX_LIST_LIMIT: usize = 1000;
+
+/// The body of `POST /v1/runs`. Every field but `layout` has a default.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct RunRequest {
+    /// `{"kind": "retina", "rings": 8, "sectors": 40, "max_radius_mm": 25}` or `{"kind":
+    /// "cartesian", "cols": 64, "rows": 64}` (as in `r3dcgi simulate`).
+    #[schema(value_type = Object)]
+    pub layout: serde_json::Value,
+    /// Patterns per cell (default 0.5).
+    pub sampling_ratio: Option<f64>,
+    /// Pattern seed; the simulator's noise seed derives from it (default 1).
+    pub seed: Option<u64>,
+    /// Laser pulses per pattern (default 1).
+    pub pulses_per_pattern: Option<u32>,
+    /// Pulse repetition rate in a burst, Hz (default 10000).
+    pub repetition_rate_hz: Option<f64>,
+    /// Energy per pulse, J (default: the simulated scene's laser; on hardware, the operator's
+    /// declaration, checked against the limit).
+    pub pulse_energy_j: Option<f64>,
+    /// Histogram bins (default 1024).
+    pub bins: Option<u32>,
+    /// Bin width, ps (default 100).
+    pub bin_width_ps: Option<f64>,
+    /// Start of bin 0 after the pulse, ns (default 0).
+    pub offset_ns: Option<f64>,
+    /// `gi` or `dgi` (default `gi`).
+    pub method: Option<String>,
+    /// Side of the slice images (default 64).
+    pub image_size: Option<usize>,
+    /// Faults for the emulated backend, `FAULT@PATTERN`.
+    pub inject: Option<Vec<String>>,
+}
+
+const REQUEST_FIELDS: &[&str] = &[
+    "layout",
+    "sampling_ratio",
+    "seed",
+    "pulses_per_pattern",
+    "repetition_rate_hz",
+    "pulse_energy_j",
+    "bins",
+    "bin_width_ps",
+    "offset_ns",
+    "method",
+    "image_size",
+    "inject",
+];
+
+/// `202` answer to a new run.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct RunCreated {
+    /// The run id.
+    pub id: String,
+    /// Its state (`queued` or, for a repeated idempotent request, whatever it is now).
+    pub state: String,
+}
+
+/// `GET /v1/runs`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RunList {
+    /// Newest first.
+    pub runs: Vec<RunView>,
+}
+
+/// Query of `GET /v1/runs`.
+#[derive(Debug, Clone, Deserialize, IntoParams)]
+pub struct ListQuery {
+    /// Only runs in this state.
+    pub state: Option<String>,
+    /// At most this many (default 100, at most 1000).
+    pub limit: Option<usize>,
+}
+
+/// `GET /v1/sim/scene`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct SceneView {
+    /// The scene's name.
+    pub name: String,
+    /// The scene in the scene-file format.
+    #[schema(value_type = Object)]
+    pub scene: serde_json::Value,
+}
+
+fn field(field: &str, message: impl Into<String>) -> FieldError {
+    FieldError {
+        field: field.to_owned(),
+        message: message.into(),
+    }
+}
+
+fn get<T: serde::de::DeserializeOwned>(
+    obj: &serde_json::Map<String, serde_json::Value>,
+    name: &str,
+    what: &str,
+    errors: &mut Vec<FieldError>,
+) -> Option<T> {
+    let v = obj.get(name)?;
+    if v.is_null() {
+        return None;
+    }
+    match serde_json::from_value::<T>(v.clone()) {
+        Ok(t) => Some(t),
+        Err(e) => {
+            errors.push(field(name, format!("expected {what}: {e}")));
+            None
+        }
+    }
+}
+
+/// Parses and validates a run request; every invalid field gets its own entry.
+fn parse_request(
+    state: &AppState,
+    body: &serde_json::Value,
+) -> Result<(SimulateRequest, Scene, serde_json::Value), Vec<FieldError>> {
+    let config = state.config();
+    let mut errors = Vec::new();
+    let Some(obj) = body.as_object() else {
+        return Err(vec![field("", "the body must be a JSON object")]);
+    };
+    for key in obj.keys() {
+        if !REQUEST_FIELDS.contains(&key.as_str()) {
+            errors.push(field(
+                key,
+                format!(
+                    "unknown field; the fields are {}",
+                    REQUEST_FIELDS.join(", ")
+                ),
+            ));
+        }
+    }
+    let layout: Option<LayoutSpec> = match obj.get("layout") {
+        None | Some(serde_json::Value::Null) => {
+            errors.push(field(
+                "layout",
+                "required, e.g. {\"kind\": \"retina\", \"rings\": 8, \"sectors\": 40, \"max_radius_mm\": 25}",
+            ));
+            None
+        }
+        Some(_) => get(
+            obj,
+            "layout",
+            "a retina or cartesian layout object",
+            &mut errors,
+        ),
+    };
+    let sampling_ratio: f64 = get(obj, "sampling_ratio", "a number", &mut errors).unwrap_or(0.5);
+    let seed: u64 = get(obj, "seed", "a non-negative integer", &mut errors).unwrap_or(1);
+    let pulses: u32 =
+        get(obj, "pulses_per_pattern", "a positive integer", &mut errors).unwrap_or(1);
+    let rate: f64 = get(obj, "repetition_rate_hz", "a number", &mut errors)
+        .unwrap_or(crate::run::DEFAULT_REPETITION_RATE_HZ);
+    let energy: Option<f64> = get(obj, "pulse_energy_j", "a number", &mut errors);
+    let bins: u32 =
+        get(obj, "bins", "a positive integer", &mut errors).unwrap_or(crate::run::DEFAULT_BINS);
+    let width_ps: f64 = get(obj, "bin_width_ps", "a number", &mut errors)
+        .unwrap_or(crate::run::DEFAULT_BIN_WIDTH_S * 1e12);
+    let offset_ns: f64 = get(obj, "offset_ns", "a number", &mut errors).unwrap_or(0.0);
+    let method_name: String =
+        get(obj, "method", "a string", &mut errors).unwrap_or_else(|| "gi".to_owned());
+    let method = match method_name.as_str() {
+        "gi" => Some(Method::Gi),
+        "dgi" => Some(Method::Dgi),
+        other => {
+            errors.push(field(
+                "method",
+                format!("expected gi or dgi, not `{other}`"),
+            ));
+            None
+        }
+    };
+    let image_size: usize =
+        get(obj, "image_size", "a positive integer", &mut errors).unwrap_or(DEFAULT_IMAGE_SIZE);
+    let inject: Vec<String> = get(
+        obj,
+        "inject",
+        "a list of FAULT@PATTERN strings",
+        &mut errors,
+    )
+    .unwrap_or_default();
+    let mut faults = Vec::new();
+    for (i, f) in inject.iter().enumerate() {
+        match f.parse::<Injection>() {
+            Ok(inj) => faults.push(inj),
+            Err(e) => errors.push(field(&format!("inject[{i}]"), e.to_string())),
+        }
+    }
+    if !faults.is_empty() && config.backend != BackendChoice::Emulated {
+        errors.push(field(
+            "inject",
+            format!(
+                "faults are injected into the emulators; this daemon runs the {} backend",
+                config.backend.as_str()
+            ),
+        ));
+    }
+    // The laser limits, before anything moves.
+    let limits = &config.laser;
+    if pulses == 0 {
+        errors.push(field("pulses_per_pattern", "must be at least 1"));
+    } else if pulses > limits.max_pulses_per_pattern {
+        errors.push(field(
+            "pulses_per_pattern",
+            format!(
+                "{pulses} exceeds the limit laser.max_pulses_per_pattern = {}",
+                limits.max_pulses_per_pattern
+            ),
+        ));
+    }
+    if !(rate.is_finite() && rate > 0.0) {
+        errors.push(field("repetition_rate_hz", "must be a positive number"));
+    } else if rate > limits.max_repetition_rate_hz {
+        errors.push(field(
+            "repetition_rate_hz",
+            format!(
+                "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
+                limits.max_repetition_rate_hz
+            ),
+        ));
+    }
+    let mut scene = match config.backend {
+        BackendChoice::Sim | BackendChoice::Emulated => (*state.runs().scene()).clone(),
+        // On hardware the scene is unknown: the default instrument for the flat field.
+        BackendChoice::Hardware => Scene {
+            name: "hardware".into(),
+            targets: Vec::new(),
+            laser: Default::default(),
+            receiver: Default::default(),
+            detector: Default::default(),
+        },
+    };
+    if let Some(e) = energy {
+        if e.is_finite() && e > 0.0 {
+            scene.laser.pulse_energy_j = e;
+        } else {
+            errors.push(field("pulse_energy_j", "must be a positive number"));
+        }
+    }
+    let e = scene.laser.pulse_energy_j;
+    if e > limits.max_pulse_energy_j {
+        errors.push(field(
+            if energy.is_some() {
+                "pulse_energy_j"
+            } else {
+                "scene.laser.pulse_energy_j"
+            },
+            format!(
+                "{e} J exceeds the limit laser.max_pulse_energy_j = {} J",
+                limits.max_pulse_energy_j
+            ),
+        ));
+    }
+    let bin_settings = BinSettings {
+        bin_width_s: width_ps * 1e-12,
+        bins,
+        offset_s: offset_ns * 1e-9,
+    };
+    if let Err(e) = bin_settings.validate() {
+        errors.push(field("bins", e.to_string()));
+    }
+    let layout = match layout {
+        Some(l) => match l.build() {
+            Ok(built) => {
+                if built.len() as u64 > u64::from(config.layouts.max_cells) {
+                    errors.push(field(
+                        "layout",
+                        format!(
+                            "{} cells exceed the limit layouts.max_cells = {}",
+                            built.len(),
+                            config.layouts.max_cells
+                        ),
+                    ));
+                }
+                Some(l)
+            }
+            Err(e) => {
+                errors.push(field(&format!("layout.{}", e.parameter), e.message));
+                None
+            }
+        },
+        None => None,
+    };
+    let (Some(layout), Some(method), true) = (layout, method, errors.is_empty()) else {
+        return Err(errors);
+    };
+    let normalised = serde_json::json!({
+        "layout": layout,
+        "sampling_ratio": sampling_ratio,
+        "seed": seed,
+        "pulses_per_pattern": pulses,
+        "repetition_rate_hz": rate,
+        "pulse_energy_j": scene.laser.pulse_energy_j,
+        "bins": bins,
+        "bin_width_ps": width_ps,
+        "offset_ns": offset_ns,
+        "method": method.as_str(),
+        "image_size": image_size,
+        "inject": inject,
+    });
+    let req = SimulateRequest {
+        scene: scene.name.clone(),
+        layout,
+        sampling_ratio,
+        seed,
+        method,
+        pulses_per_pattern: pulses,
+        repetition_rate_hz: rate,
+        bins: bin_settings,
+        image_size,
+        timing: config.sim_timing,
+        backend: if config.backend == BackendChoice::Emulated {
+            Backend::Emulated
+        } else {
+            Backend::Sim
+        },
+        faults,
+        out: std::path::PathBuf::new(),
+    };
+    Ok((req, scene, normalised))
+}
+
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let s = v.to_str().map_err(|_| ApiError::InvalidIdempotencyKey {
+        message: "must be printable ASCII".into(),
+    })?;
+    let s = s.trim().trim_matches('"');
+    if s.is_empty() || s.len() > MAX_IDEMPOTENCY_KEY_LEN {
+        return Err(ApiError::InvalidIdempotencyKey {
+            message: format!("must be 1..={MAX_IDEMPOTENCY_KEY_LEN} characters"),
+        });
+    }
+    Ok(Some(s.to_owned()))
+}
+
+fn storage_error(e: storage::StorageError) -> ApiError {
+    ApiError::Storage {
+        message: e.to_string(),
+    }
+}
+
+fn created(view_id: &str, state: &str) -> Response {
+    let location = format!("/v1/runs/{view_id}");
+    let mut r = (
+        StatusCode::ACCEPTED,
+        Json(RunCreated {
+            id: view_id.to_owned(),
+            state: state.to_owned(),
+        }),
+    )
+        .into_response();
+    if let Ok(v) = HeaderValue::from_str(&location) {
+        r.headers_mut().insert(header::LOCATION, v);
+    }
+    r
+}
+
+/// Starts a run.
+#[utoipa::path(
+    post,
+    path = "/v1/runs",
+    tag = "runs",
+    request_body = RunRequest,
+    params(("Idempotency-Key" = Option<String>, Header, description = "Repeating a request with the same key returns the run it created instead of starting another")),
+    responses(
+        (status = 202, description = "Run accepted; `Location` names it", body = RunCreated),
+        (status = 400, description = "Malformed body or idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "`instrument-busy` (names the active run) or `interlock`", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid fields, one entry each in `errors`; or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn post_run(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    let content_type = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_owned();
+    let essence = content_type
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    if essence != "application/json" {
+        return Err(ApiError::UnsupportedMediaType {
+            content_type: if content_type.is_empty() {
+                "(none)".into()
+            } else {
+                content_type
+            },
+        });
+    }
+    let key = idempotency_key(&headers)?;
+    let value: serde_json::Value =
+        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
+            message: e.to_string(),
+        })?;
+    if !value.is_object() {
+        return Err(ApiError::MalformedBody {
+            message: "expected an object".into(),
+        });
+    }
+    let (req, scene, normalised) =
+        parse_request(&state, &value).map_err(|errors| ApiError::InvalidRequest { errors })?;
+    if let Some(k) = &key {
+        if let Some(existing) = state
+            .runs()
+            .catalogue()
+            .find_by_idempotency_key(k)
+            .map_err(storage_error)?
+        {
+            if existing.request_digest.as_deref() == Some(request_digest(&normalised).as_str())
+                && existing.request == normalised
+            {
+                return Ok(created(&existing.id, existing.state.as_str()));
+            }
+            return Err(ApiError::IdempotencyKeyReused {
+                key: k.clone(),
+                run: existing.id,
+            });
+        }
+    }
+    let plan = plan_from_request(&req, scene, normalised, key).map_err(|e| match e {
+        crate::Error::Invalid { field: f, message } => ApiError::InvalidRequest {
+            errors: vec![field(&f, message)],
+        },
+        crate::Error::Layout(e) => ApiError::InvalidRequest {
+            errors: vec![field(&format!("layout.{}", e.parameter), e.message)],
+        },
+        other => ApiError::InvalidRequest {
+            errors: vec![field("", other.to_string())],
+        },
+    })?;
+    match state.runs().start(plan).await {
+        Ok(view) => Ok(created(&view.id, view.state.as_str())),
+        Err(StartError::Busy { active }) => Err(ApiError::InstrumentBusy { active_run: active }),
+        Err(StartError::Interlock(message)) => Err(ApiError::InterlockOpen { message }),
+        Err(StartError::Unavailable(message)) => Err(ApiError::DeviceUnavailable { message }),
+        Err(StartError::ShuttingDown) => Err(ApiError::ShuttingDown),
+        Err(StartError::Storage(storage::StorageError::DuplicateIdempotencyKey {
+            key,
+            existing_id,
+        })) => Err(ApiError::IdempotencyKeyReused {
+            key,
+            run: existing_id,
+        }),
+        Err(StartError::Storage(e)) => Err(storage_error(e)),
+        Err(StartError::Folder(message)) => Err(ApiError::Storage { message }),
+    }
+}
+
+/// Lists runs, newest first.
+#[utoipa::path(
+    get,
+    path = "/v1/runs",
+    tag = "runs",
+    params(ListQuery),
+    responses(
+        (status = 200, description = "Runs", body = RunList),
+        (status = 400, description = "Unknown state", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn list_runs(
+    State(state): State<AppState>,
+    Query(q): Query<ListQuery>,
+) -> Result<Json<RunList>, ApiError> {
+    let filter = match q.state.as_deref() {
+        None => None,
+        Some(s) => Some(
+            s.parse::<RunState>()
+                .map_err(|message| ApiError::MalformedBody { message })?,
+        ),
+    };
+    let limit = q.limit.unwrap_or(100).clamp(1, MAX_LIST_LIMIT);
+    let runs = state
+        .runs()
+        .catalogue()
+        .list(limit, filter)
+        .map_err(storage_error)?;
+    Ok(Json(RunList {
+        runs: runs.iter().map(RunView::from_record).collect(),
+    }))
+}
+
+fn checked_id(id: &str) -> Result<(), ApiError> {
+    if storage::is_valid_run_id(id) {
+        Ok(())
+    } else {
+        Err(ApiError::InvalidRunId { id: id.to_owned() })
+    }
+}
+
+fn load_view(state: &AppState, id: &str) -> Result<RunView, ApiError> {
+    checked_id(id)?;
+    state
+        .runs()
+        .view(id)
+        .map_err(storage_error)?
+        .ok_or_else(|| ApiError::RunNotFound { id: id.to_owned() })
+}
+
+/// One run: state, progress with ETA, error, and the summary once finished.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = String, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The run", body = RunView),
+        (status = 400, description = "Not a run id", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RunView>, ApiError> {
+    load_view(&state, &id).map(Json)
+}
+
+/// Cancels a queued or running run; what was measured is kept.
+#[utoipa::path(
+    post,
+    path = "/v1/runs/{id}/cancel",
+    tag = "runs",
+    params(("id" = String, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The run has stopped (state `cancelled`)", body = RunView),
+        (status = 202, description = "Cancel requested; the run is still stopping", body = RunView),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The run has already ended", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn cancel_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let view = load_view(&state, &id)?;
+    if view.state.is_terminal() {
+        return Err(ApiError::RunFinished {
+            id,
+            state: view.state.as_str().into(),
+        });
+    }
+    let Some(after) = state.runs().cancel(&id).await else {
+        // Not active in this process although the catalogue says so: it ended meanwhile.
+        let view = load_view(&state, &id)?;
+        return Err(ApiError::RunFinished {
+            id,
+            state: view.state.as_str().into(),
+        });
+    };
+    let status = if after.state.is_terminal() {
+        StatusCode::OK
+    } else {
+        StatusCode::ACCEPTED
+    };
+    Ok((status, Json(after)).into_response())
+}
+
+fn sse_event(e: &RunEvent) -> Event {
+    Event::default()
+        .id(e.id.to_string())
+        .event(e.name)
+        .data(e.data.to_string())
+}
+
+/// Server-Sent Events of a run: a `snapshot` first (the whole run), then `state` and `progress`
+/// events with ids; `Last-Event-ID` resumes after the given event; keep-alive comments every
+/// 15 s; the stream ends after the run's final `state` event.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/events",
+    tag = "runs",
+    params(
+        ("id" = String, Path, description = "Run id"),
+        ("Last-Event-ID" = Option<String>, Header, description = "Resume after this event")
+    ),
+    responses(
+        (status = 200, description = "text/event-stream of `snapshot`, `state` and `progress` events", content_type = "text/event-stream"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn run_events(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    load_view(&state, &id)?;
+    let last_id = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|s| s.trim().parse::<u64>().ok());
+    let events = state.runs().events(&id);
+    let sub = events.subscribe(last_id);
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Event, Infallible>>(64);
+    let manager = state.runs().clone();
+    let mut shutdown = manager.shutdown_signal();
+    tokio::spawn(async move {
+        let Subscription {
+            backlog,
+            needs_snapshot,
+            last_id,
+            finished,
+            mut live,
+        } = sub;
+        let snapshot = |manager: &super::runs::RunManager, last: u64| {
+            let view = manager.view(&id).ok().flatten();
+            let terminal = view.as_ref().is_none_or(|v| v.state.is_terminal());
+            let data = serde_json::to_value(&view).unwrap_or_default();
+            (
+                Event::default()
+                    .id(last.to_string())
+                    .event("snapshot")
+                    .data(data.to_string()),
+                terminal,
+            )
+        };
+        if needs_snapshot {
+            let (event, terminal) = snapshot(&manager, last_id);
+            if tx.send(Ok(event)).await.is_err() {
+                return;
+            }
+            // A finished run (or one that ended with no log in this process) has nothing more.
+            if terminal && (finished || !events.is_finished()) {
+                return;
+            }
+        }
+        for e in &backlog {
+            if tx.send(Ok(sse_event(e))).await.is_err() || e.terminal {
+                return;
+            }
+        }
+        if finished && backlog.is_empty() && !needs_snapshot {
+            return;
+        }
+        loop {
+            tokio::select! {
+                received = live.recv() => match received {
+                    Ok(e) => {
+                        if e.id <= last_id {
+                            continue;
+                        }
+                        if tx.send(Ok(sse_event(&e))).await.is_err() || e.terminal {
+                            return;
+                        }
+                    }
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
+                        // Too slow for the live channel: start again from a snapshot.
+                        let (event, terminal) = snapshot(&manager, 0);
+                        if tx.send(Ok(event)).await.is_err() || terminal {
+                            return;
+                        }
+                    }
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                },
+                () = async {
+                    let _ = shutdown.wait_for(|s| *s).await;
+                } => return,
+                () = tx.closed() => return,
+            }
+        }
+    });
+    let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
+    Ok(Sse::new(stream)
+        .keep_alive(KeepAlive::new().interval(SSE_KEEP_ALIVE))
+        .into_response())
+}
+
+/// Result file names and their content types.
+fn result_file(name: &str) -> Option<(&'static str, String)> {
+    let types = [
+        ("summary.json", "application/json"),
+        ("spec.json", "application/json"),
+        ("histograms.npy", "application/octet-stream"),
+        ("patterns.npy", "application/octet-stream"),
+        ("saturated.npy", "application/octet-stream"),
+        ("depth.png", "image/png"),
+        ("depth.npy", "application/octet-stream"),
+        ("pointcloud.ply", "application/octet-stream"),
+    ];
+    types
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(n, t)| (*t, (*n).to_owned()))
+}
+
+async fn serve_file(
+    state: &AppState,
+    id: &str,
+    file: &str,
+    content_type: &'static str,
+    asked: &str,
+) -> Result<Response, ApiError> {
+    let view = load_view(state, id)?;
+    if !view.state.is_terminal() {
+        return Err(ApiError::RunNotFinished {
+            id: id.to_owned(),
+            state: view.state.as_str().into(),
+        });
+    }
+    let path = state.runs().run_dir(id).join(file);
+    let f = match tokio::fs::File::open(&path).await {
+        Ok(f) => f,
+        Err(_) => {
+            return Err(ApiError::ResultNotFound {
+                id: id.to_owned(),
+                name: asked.to_owned(),
+            })
+        }
+    };
+    let len = f.metadata().await.map(|m| m.len()).ok();
+    // Streamed: a long run's histograms can be larger than memory should hold per request.
+    let body = Body::from_stream(tokio_util::io::ReaderStream::new(f));
+    let mut r = Response::new(body);
+    r.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    if let Some(len) = len {
+        if let Ok(v) = HeaderValue::from_str(&len.to_string()) {
+            r.headers_mut().insert(header::CONTENT_LENGTH, v);
+        }
+    }
+    Ok(r)
+}
+
+/// A result file of a finished run: `summary.json`, `spec.json`, `histograms.npy`,
+/// `patterns.npy`, `saturated.npy`, `depth.png`, `depth.npy`, `pointcloud.ply`.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/{file}",
+    tag = "results",
+    params(("id" = String, Path, description = "Run id"), ("file" = String, Path, description = "Result file name")),
+    responses(
+        (status = 200, description = "The file", content_type = "application/octet-stream"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run or result", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn run_result(
+    State(state): State<AppState>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    checked_id(&id)?;
+    let Some((content_type, name)) = result_file(&file) else {
+        return Err(ApiError::ResultNotFound { id, name: file });
+    };
+    serve_file(&state, &id, &name, content_type, &file).await
+}
+
+/// Slice `k` of a finished run: `{k}.npy` (the Cartesian image, f32) or `{k}.png`.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/slices/{slice}",
+    tag = "results",
+    params(("id" = String, Path, description = "Run id"), ("slice" = String, Path, description = "`3.npy` or `3.png`")),
+    responses(
+        (status = 200, description = "The slice", content_type = "application/octet-stream"),
+        (status = 404, description = "No such run or slice", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn run_slice(
+    State(state): State<AppState>,
+    Path((id, slice)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    checked_id(&id)?;
+    let not_found = || ApiError::ResultNotFound {
+        id: id.clone(),
+        name: format!("slices/{slice}"),
+    };
+    let (k, ext) = slice.split_once('.').ok_or_else(not_found)?;
+    let k: usize = k.parse().map_err(|_| not_found())?;
+    let (file, ct) = match ext {
+        "npy" => (format!("slice_{k}.npy"), "application/octet-stream"),
+        "png" => (format!("slice_{k}.png"), "image/png"),
+        _ => return Err(not_found()),
+    };
+    serve_file(&state, &id, &file, ct, &format!("slices/{slice}")).await
+}
+
+/// The log-polar image (rings x sectors, f32) of slice `k` of a finished retina run.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/slices/{k}/logpolar.npy",
+    tag = "results",
+    params(("id" = String, Path, description = "Run id"), ("k" = usize, Path, description = "Slice index")),
+    responses(
+        (status = 200, description = "The log-polar image", content_type = "application/octet-stream"),
+        (status = 404, description = "No such run or slice (or a Cartesian layout)", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn run_slice_logpolar(
+    State(state): State<AppState>,
+    Path((id, k)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    checked_id(&id)?;
+    let asked = format!("slices/{k}/logpolar.npy");
+    let k: usize = k.parse().map_err(|_| ApiError::ResultNotFound {
+        id: id.clone(),
+        name: asked.clone(),
+    })?;
+    serve_file(
+        &state,
+        &id,
+        &format!("slice_{k}_logpolar.npy"),
+        "application/octet-stream",
+        &asked,
+    )
+    .await
+}
+
+/// A live depth map of the histograms stored so far (while running); the final depth map once
+/// the run has ended.
+#[utoipa::path(
+    get,
+    path = "/v1/runs/{id}/preview.png",
+    tag = "results",
+    params(("id" = String, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "PNG", content_type = "image/png"),
+        (status = 404, description = "No such run, or nothing to show yet", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn run_preview(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let view = load_view(&state, &id)?;
+    let path = match state.runs().preview(&id).await {
+        Some(Ok(p)) => p,
+        Some(Err(message)) => {
+            return Err(ApiError::Internal { message });
+        }
+        None => {
+            if !view.state.is_terminal() {
+                return Err(ApiError::ResultNotFound {
+                    id,
+                    name: "preview.png".into(),
+                });
+            }
+            state.runs().run_dir(&id).join("depth.png")
+        }
+    };
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response()),
+        Err(_) => Err(ApiError::ResultNotFound {
+            id,
+            name: "preview.png".into(),
+        }),
+    }
+}
+
+/// Makes the rig safe now: laser disarmed, DMD parked, the active run failed. Never refused for
+/// being busy.
+#[utoipa::path(
+    post,
+    path = "/v1/safety/stop",
+    tag = "safety",
+    responses(
+        (status = 200, description = "What the make-safe achieved", body = SafetyStopReport),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn safety_stop(State(state): State<AppState>) -> Json<SafetyStopReport> {
+    let report = state.runs().safety_stop().await;
+    tracing::warn!(
+        run = report.stopped_run.as_deref().unwrap_or("-"),
+        laser_disarmed = report.laser_disarmed,
+        dmd_parked = report.dmd_parked,
+        latency_ms = report.latency_s * 1e3,
+        "safety stop"
+    );
+    Json(report)
+}
+
+fn require_sim(state: &AppState) -> Result<(), ApiError> {
+    match state.config().backend {
+        BackendChoice::Sim | BackendChoice::Emulated => Ok(()),
+        b => Err(ApiError::NotSimulated {
+            backend: b.as_str().into(),
+        }),
+    }
+}
+
+/// The scene the simulator measures (`paper` until one is put).
+#[utoipa::path(
+    get,
+    path = "/v1/sim/scene",
+    tag = "simulator",
+    responses(
+        (status = 200, description = "The scene", body = SceneView),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Not a simulated backend", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_scene(State(state): State<AppState>) -> Result<Json<SceneView>, ApiError> {
+    require_sim(&state)?;
+    let scene = state.runs().scene();
+    Ok(Json(SceneView {
+        name: scene.name.clone(),
+        scene: scene.to_json(),
+    }))
+}
+
+/// Sets the scene: a built-in name as a JSON string (`"pentagram"`) or a scene object in the
+/// scene-file format. Image targets may use only the built-in image (`builtin:cameraman`): the
+/// API does not read files on the server.
+#[utoipa::path(
+    put,
+    path = "/v1/sim/scene",
+    tag = "simulator",
+    request_body(content = Object, description = "A built-in scene name (JSON string) or a scene object"),
+    responses(
+        (status = 200, description = "The new scene", body = SceneView),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Not a simulated backend", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Not a valid scene", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn put_scene(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Result<Json<SceneView>, ApiError> {
+    require_sim(&state)?;
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    if ct.split(';').next().unwrap_or("").trim() != "application/json" {
+        return Err(ApiError::UnsupportedMediaType {
+            content_type: if ct.is_empty() {
+                "(none)".into()
+            } else {
+                ct.into()
+            },
+        });
+    }
+    let value: serde_json::Value =
+        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
+            message: e.to_string(),
+        })?;
+    let invalid = |message: String| ApiError::InvalidRequest {
+        errors: vec![field("scene", message)],
+    };
+    let scene = match &value {
+        serde_json::Value::String(name) => {
+            if !Scene::BUILTIN_NAMES.contains(&name.as_str()) {
+                return Err(invalid(format!(
+                    "unknown built-in scene `{name}` (built-ins: {})",
+                    Scene::BUILTIN_NAMES.join(", ")
+                )));
+            }
+            Scene::builtin(name).map_err(|e| invalid(e.to_string()))?
+        }
+        serde_json::Value::Object(obj) => {
+            if let Some(targets) = obj.get("targets").and_then(|t| t.as_array()) {
+                for (i, t) in targets.iter().enumerate() {
+                    if let Some(p) = t.get("path").and_then(|p| p.as_str()) {
+                        if !p.starts_with("builtin:") {
+                            return Err(ApiError::InvalidRequest {
+                                errors: vec![field(
+                                    &format!("targets[{i}].path"),
+                                    "image files are not read over the API; use builtin:cameraman or a scene file with r3dcgi simulate",
+                                )],
+                            });
+                        }
+                    }
+                }
+            }
+            let name = obj
+                .get("name")
+                .and_then(|n| n.as_str())
+                .unwrap_or("api")
+                .to_owned();
+            Scene::from_json_str(&value.to_string(), std::path::Path::new(""), &name)
+                .map_err(|e| invalid(e.to_string()))?
+        }
+        _ => {
+            return Err(invalid(
+                "expected a built-in scene name (string) or a scene object".into(),
+            ))
+        }
+    };
+    let view = SceneView {
+        name: scene.name.clone(),
+        scene: scene.to_json(),
+    };
+    state
+        .runs()
+        .set_scene(scene)
+        .map_err(|message| ApiError::Storage { message })?;
+    Ok(Json(view))
+}
+
+/// Prometheus metrics.
+#[utoipa::path(
+    get,
+    path = "/metrics",
+    tag = "service",
+    responses(
+        (status = 200, description = "Prometheus text exposition", content_type = "text/plain"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn metrics(State(state): State<AppState>) -> Response {
+    state.runs().refresh_metrics();
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        state.metrics().encode(),
+    )
+        .into_response()
+}
