@@ -310,7 +310,8 @@ impl RunManager {
     pub fn set_scene(&self, scene: Scene) -> Result<(), String> {
         let path = self.inner.config.data_dir.join(SCENE_FILE);
         let tmp = path.with_extension("json.tmp");
-        let text = serde_json::to_string_pretty(&scene.to_json()).map_err(|e| e.to_string())?;
+        let stored = serde_json::json!({"name": scene.name, "scene": scene.to_json()});
+        let text = serde_json::to_string_pretty(&stored).map_err(|e| e.to_string())?;
         std::fs::write(&tmp, text)
             .and_then(|()| std::fs::rename(&tmp, &path))
             .map_err(|e| format!("{}: {e}", path.display()))?;
@@ -1055,7 +1056,9 @@ fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), String> 
 fn load_scene_file(data_dir: &Path) -> Option<Scene> {
     let path = data_dir.join(SCENE_FILE);
     let text = std::fs::read_to_string(&path).ok()?;
-    match Scene::from_json_str(&text, data_dir, "stored") {
+    let stored: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let name = stored["name"].as_str().unwrap_or("stored").to_owned();
+    match Scene::from_json_str(&stored["scene"].to_string(), data_dir, &name) {
         Ok(s) => Some(s),
         Err(e) => {
             tracing::warn!("{}: {e}; using the paper scene", path.display());
