@@ -1429,7 +1429,7 @@ pub fn encode_records(record_type: RecordType, events: &[Event]) -> Result<Vec<u
 }
 
 fn pad8(out: &mut Vec<u8>) {
-    while out.len() % 8 != 0 {
+    while !out.len().is_multiple_of(8) {
         out.push(0);
     }
 }

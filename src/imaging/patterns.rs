@@ -55,7 +55,7 @@ impl PatternSet {
         if cells == 0 {
             return Err("patterns have no cell".into());
         }
-        if bytes.len() % cells != 0 {
+        if !bytes.len().is_multiple_of(cells) {
             return Err(format!(
                 "{} values do not make whole patterns of {cells} cells",
                 bytes.len()

@@ -252,7 +252,7 @@ impl RowEngine {
                     self.counters.dropped_while_configuring += b.data.len() as u64;
                     return Ok(());
                 }
-                if b.data.len() % BULK_PACKET != 0 {
+                if !b.data.len().is_multiple_of(BULK_PACKET) {
                     self.counters.unaligned_bulk_transfers += 1;
                 }
                 let room = FIFO_CAPACITY.saturating_sub(self.fifo.len());

@@ -73,7 +73,7 @@ pub fn parse_intel_hex(text: &str) -> Result<Vec<Fx2Segment>, D4100Error> {
 /// Decodes pairs of hex digits; `None` on odd length or a non-hex character.
 fn decode_hex(s: &str) -> Option<Vec<u8>> {
     let b = s.as_bytes();
-    if b.len() % 2 != 0 {
+    if !b.len().is_multiple_of(2) {
         return None;
     }
     b.chunks_exact(2)

@@ -142,7 +142,7 @@ pub fn load_control() -> Vec<Transfer> {
 /// custom sequences; [`frame_upload`] is the normal way to send a frame.
 pub fn load_data(rows: &[u8], config: &Config) -> Result<Vec<Transfer>, D4100Error> {
     config.validate()?;
-    if rows.is_empty() || rows.len() % ROW_BYTES != 0 {
+    if rows.is_empty() || !rows.len().is_multiple_of(ROW_BYTES) {
         return Err(D4100Error::InvalidArgument {
             reason: "row data must be a non-empty multiple of 128 bytes",
         });
