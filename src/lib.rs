@@ -5,6 +5,7 @@
 //! run folder ([`run`]) and the acquisition daemon ([`daemon`]); the binary `r3dcgi` is a thin
 //! CLI over it.
 pub mod acquire;
+pub mod bench;
 pub mod daemon;
 pub mod error;
 pub mod imaging;

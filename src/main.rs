@@ -73,6 +73,34 @@ enum Command {
     },
     /// Run the acquisition daemon (REST API) until SIGINT or SIGTERM.
     Serve(ServeArgs),
+    /// Benchmarks (figures for notes; tests never depend on speed).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Request latency while clients poll and follow a run, POST-to-first-pattern time and
+    /// make-safe latency, against an in-process daemon on the simulator.
+    Daemon {
+        /// Clients during the run (half poll GET /v1/runs/{id}, half follow its events).
+        #[arg(long, default_value_t = 8)]
+        clients: usize,
+        /// Pause between one poller's requests, ms.
+        #[arg(long, default_value_t = 10)]
+        poll_ms: u64,
+        /// Simulated device timing.
+        #[arg(long, value_enum, default_value = "realistic")]
+        sim_timing: TimingArg,
+        /// Patterns per cell of the measured run (8 x 40 retina layout, 952 cells).
+        #[arg(long, default_value_t = 1.0)]
+        sampling_ratio: f64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Args)]
@@ -318,6 +346,11 @@ fn usage_error(message: impl std::fmt::Display) -> ExitCode {
     ExitCode::from(2)
 }
 
+fn runtime_error(message: impl std::fmt::Display) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::from(1)
+}
+
 /// Exit code of a library error: 1 for I/O (the input was fine), 2 for bad input.
 fn library_error(e: &r3dcgi::Error) -> ExitCode {
     eprintln!("error: {e}");
@@ -524,7 +557,102 @@ fn main() -> ExitCode {
             Err(e) => library_error(&e),
         },
         Command::Serve(args) => serve(args),
+        Command::Bench { command } => bench(command),
     }
+}
+
+fn bench(command: BenchCommand) -> ExitCode {
+    match command {
+        BenchCommand::Daemon {
+            clients,
+            poll_ms,
+            sim_timing,
+            sampling_ratio,
+            json,
+        } => {
+            if clients == 0 || clients > 256 {
+                return usage_error(anyhow::anyhow!("--clients must be in 1..=256"));
+            }
+            if !(sampling_ratio.is_finite() && sampling_ratio > 0.0 && sampling_ratio <= 20.0) {
+                return usage_error(anyhow::anyhow!("--sampling-ratio must be in (0, 20]"));
+            }
+            let options = r3dcgi::bench::DaemonBenchOptions {
+                clients,
+                poll_interval: std::time::Duration::from_millis(poll_ms),
+                timing: match sim_timing {
+                    TimingArg::Fast => r3dcgi_sim::SimTiming::Fast,
+                    TimingArg::Realistic => r3dcgi_sim::SimTiming::Realistic,
+                },
+                sampling_ratio,
+            };
+            let scratch = match tempfile_dir() {
+                Ok(d) => d,
+                Err(e) => return runtime_error(e),
+            };
+            let runtime = match tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(r) => r,
+                Err(e) => return runtime_error(anyhow::anyhow!("cannot start the runtime: {e}")),
+            };
+            let result = runtime.block_on(r3dcgi::bench::daemon_latency(&options, &scratch));
+            let _ = std::fs::remove_dir_all(&scratch);
+            match result {
+                Ok(report) => {
+                    if json {
+                        outln!(
+                            "{}",
+                            serde_json::to_string_pretty(&report).unwrap_or_default()
+                        );
+                    } else {
+                        let l = |x: &r3dcgi::bench::Latency| {
+                            format!(
+                                "p50 {:.2} ms, p95 {:.2} ms, p99 {:.2} ms, max {:.2} ms ({} requests)",
+                                x.p50_ms, x.p95_ms, x.p99_ms, x.max_ms, x.n
+                            )
+                        };
+                        outln!(
+                            "run: {} patterns in {:.2} s ({:?} timing), {} clients",
+                            report.patterns,
+                            report.run_s,
+                            report.timing,
+                            report.clients
+                        );
+                        outln!("GET /v1/runs/{{id}} idle:       {}", l(&report.idle_get));
+                        outln!(
+                            "GET /v1/runs/{{id}} during run: {}",
+                            l(&report.get_during_run)
+                        );
+                        outln!("events received by followers: {}", report.events_received);
+                        outln!("POST /v1/runs answered in {:.2} ms; first pattern stored {:.2} ms after POST; first progress event {:.2} ms after POST", report.post_ms, report.post_to_first_pattern_ms, report.post_to_first_progress_event_ms);
+                        outln!(
+                            "safety stop: round trip {:.2} ms, make-safe {:.2} ms, confirmed {}",
+                            report.safety_stop_round_trip_ms,
+                            report.safety_stop_latency_ms,
+                            report.safety_stop_confirmed
+                        );
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => runtime_error(anyhow::anyhow!("{e}")),
+            }
+        }
+    }
+}
+
+/// A fresh scratch directory for a benchmark's daemon data.
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!(
+        "r3dcgi-bench-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0)
+    ));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
 }
 
 fn serve(args: ServeArgs) -> ExitCode {

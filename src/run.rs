@@ -325,6 +325,12 @@ pub struct PreparedRun {
 /// Validates `req` against `scene` and resolves everything a run needs.
 pub fn prepare(req: &SimulateRequest, scene: Scene) -> Result<PreparedRun> {
     let layout = req.layout.build()?;
+    prepare_built(req, scene, layout)
+}
+
+/// [`prepare`] with the layout already built from `req.layout` (building one takes tens of
+/// milliseconds; callers that built it to check it need not build it twice).
+pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Result<PreparedRun> {
     let m = validate_request(req, layout.len())?;
     if req.backend == Backend::Sim && !req.faults.is_empty() {
         return Err(Error::invalid(

@@ -543,7 +543,12 @@ fn the_example_config_parses_and_validates() {
         .lines()
         .map(|l| {
             let t = l.strip_prefix("# ").unwrap_or(l);
-            if t.starts_with("[devices.") || t.starts_with("selector") || t.starts_with("baud") {
+            if t.starts_with("[devices.")
+                || t.starts_with("selector")
+                || t.starts_with("baud")
+                || t.starts_with("model")
+                || t.starts_with("interlock_input")
+            {
                 format!("{t}\n")
             } else {
                 format!("{l}\n")
@@ -553,6 +558,11 @@ fn the_example_config_parses_and_validates() {
     let c = Config::from_toml_str(&uncommented, "uncommented").expect("parses");
     c.validate().expect("validates");
     assert!(c.devices.dmd.is_some() && c.devices.pulser.is_some() && c.devices.detector.is_some());
+    assert_eq!(
+        c.devices.pulser.as_ref().and_then(|p| p.model.as_deref()),
+        Some("bnc575")
+    );
+    assert!(c.safety.interlock_input.is_some());
 }
 
 #[test]

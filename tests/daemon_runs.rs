@@ -819,3 +819,58 @@ async fn kill_9_mid_run_then_restart_leaves_the_run_interrupted_with_its_data() 
     assert_eq!(summary["safety"]["laser_disarmed"], true);
     assert_eq!(summary["safety"]["dmd_parked"], true);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hardware_backend_starts_without_its_devices_and_refuses_runs_until_they_are_there() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut c = config(&dir.path().join("data"));
+    c.backend = BackendChoice::Hardware;
+    c.safety.emission_permitted = Some(true);
+    let sel = |s: &str| {
+        Some(r3dcgi::daemon::config::DeviceSelector {
+            selector: s.to_owned(),
+            baud: None,
+            model: None,
+        })
+    };
+    c.devices.dmd = sel("usb:0451:af33");
+    c.devices.pulser = sel(&dir.path().join("no-pulser").display().to_string());
+    c.devices.detector = sel(&dir.path().join("no-detector").display().to_string());
+    let d = Daemon::start(c).await;
+    let devices = d.get_json("/v1/devices").await;
+    assert_eq!(devices["backend"], "hardware");
+    let states: Vec<(&str, &str)> = devices["devices"]
+        .as_array()
+        .expect("devices")
+        .iter()
+        .map(|x| {
+            (
+                x["role"].as_str().unwrap_or(""),
+                x["state"].as_str().unwrap_or(""),
+            )
+        })
+        .collect();
+    assert_eq!(states.len(), 3);
+    assert!(states.iter().all(|(_, s)| *s != "connected"), "{states:?}");
+    let r = d.get("/v1/ready").await;
+    assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let r = d
+        .post_json("/v1/runs", &json!({"layout": retina_8x40()}))
+        .await;
+    let p = problem(r, 503, "device-unavailable").await;
+    assert!(p["detail"].as_str().is_some_and(|s| s.contains("pulser")));
+    problem(d.get("/v1/sim/scene").await, 409, "not-simulated").await;
+    // A safety stop with no run still answers, making the (absent) devices as safe as it can.
+    let r = d.post_json("/v1/safety/stop", &json!({})).await;
+    assert_eq!(r.status(), StatusCode::OK);
+    let report: Value = r.json().await.expect("JSON");
+    assert_eq!(report["scope"], "idle-rig");
+    assert_eq!(
+        report["laser_disarmed"], false,
+        "a missing pulser cannot confirm: {report}"
+    );
+    assert!(report["errors"][0]
+        .as_str()
+        .is_some_and(|e| e.contains("pulser")));
+    d.stop().await;
+}

@@ -188,6 +188,8 @@ struct ActiveRun {
     control: Arc<RunControl>,
     live: Arc<LiveRun>,
     finished: watch::Receiver<Option<SafetyReport>>,
+    /// Set as soon as the engine has made the rig safe, before the results are written.
+    safe: watch::Receiver<Option<SafetyReport>>,
 }
 
 struct Inner {
@@ -444,6 +446,7 @@ impl RunManager {
         let prepared = Arc::new(prepared);
         let control = RunControl::new();
         let (done_tx, done_rx) = watch::channel(None);
+        let (safe_tx, safe_rx) = watch::channel(None);
         let live = Arc::new(LiveRun {
             prepared: prepared.clone(),
             data: Mutex::new(LiveData {
@@ -458,6 +461,7 @@ impl RunManager {
             control: control.clone(),
             live: live.clone(),
             finished: done_rx,
+            safe: safe_rx,
         }));
         let view = RunView::from_record(&record);
         self.events(&id)
@@ -466,7 +470,15 @@ impl RunManager {
         let faults = plan.faults;
         tokio::spawn(async move {
             manager
-                .run_task(id, prepared, faults, control, live, writer, done_tx)
+                .run_task(
+                    id,
+                    prepared,
+                    faults,
+                    control,
+                    live,
+                    writer,
+                    (safe_tx, done_tx),
+                )
                 .await;
         });
         Ok(view)
@@ -481,7 +493,10 @@ impl RunManager {
         control: Arc<RunControl>,
         live: Arc<LiveRun>,
         writer: ChunkWriter,
-        done: watch::Sender<Option<SafetyReport>>,
+        (safe, done): (
+            watch::Sender<Option<SafetyReport>>,
+            watch::Sender<Option<SafetyReport>>,
+        ),
     ) {
         let started = Instant::now();
         let dir = self.run_dir(&id);
@@ -534,6 +549,7 @@ impl RunManager {
                     errors: vec!["no rig was opened".into()],
                 };
                 self.finish_run(&id, &events, RunState::Failed, Some(&error), None);
+                let _ = safe.send(Some(safety.clone()));
                 let _ = done.send(Some(safety));
                 self.set_active(None);
                 return;
@@ -620,6 +636,7 @@ impl RunManager {
             self.inner.metrics.device_error(&e.device, &e.kind);
         }
         let safety = outcome.safety.clone();
+        let _ = safe.send(Some(safety.clone()));
         // Results are CPU work and file I/O: off the async threads.
         let results_dir = dir.clone();
         let results_prepared = prepared.clone();
@@ -710,9 +727,24 @@ impl RunManager {
 
     async fn make_safe_slot(&self) -> SafetyReport {
         match tokio::time::timeout(SAFETY_STOP_WAIT, self.inner.rig_slot.lock()).await {
-            Ok(mut slot) => match slot.as_mut() {
-                Some(rig) => rig.make_safe().await,
-                None => SafetyReport {
+            Ok(mut slot) => match (slot.as_mut(), &self.inner.hardware) {
+                (Some(rig), _) => rig.make_safe().await,
+                // The hardware rig before its first run: make safe through the supervised
+                // devices; a disconnected one cannot confirm anything.
+                (None, Some(hw)) => match hw.rig() {
+                    Ok(mut rig) => {
+                        let report = rig.make_safe().await;
+                        *slot = Some(rig);
+                        report
+                    }
+                    Err(message) => SafetyReport {
+                        laser_disarmed: false,
+                        dmd_parked: false,
+                        at_unix_s: storage::now_unix_s(),
+                        errors: vec![message],
+                    },
+                },
+                (None, None) => SafetyReport {
                     laser_disarmed: true,
                     dmd_parked: true,
                     at_unix_s: storage::now_unix_s(),
@@ -777,7 +809,7 @@ impl RunManager {
         self.inner.metrics.make_safe_total.inc();
         if let Some(active) = self.active() {
             active.control.stop(StopReason::SafetyStop);
-            let mut finished = active.finished.clone();
+            let mut finished = active.safe.clone();
             let report: Option<SafetyReport> = {
                 let waited =
                     tokio::time::timeout(SAFETY_STOP_WAIT, finished.wait_for(|s| s.is_some()))
@@ -801,7 +833,7 @@ impl RunManager {
                 scope: "run".into(),
             };
         }
-        let has_rig = self.inner.rig_slot.lock().await.is_some();
+        let has_rig = self.inner.rig_slot.lock().await.is_some() || self.inner.hardware.is_some();
         let report = self.make_safe_slot().await;
         SafetyStopReport {
             stopped_run: None,
@@ -958,7 +990,10 @@ impl PatternSink for DaemonSink {
             data.counts.extend_from_slice(&h.counts);
             data.saturated.push(h.saturated);
         }
-        if self.writer.pending() >= CHUNK_MAX_PATTERNS || self.last_flush.elapsed() >= CHUNK_MAX_AGE
+        // The first histogram is stored at once, so followers see the run start measuring.
+        if self.writer.durable() == 0
+            || self.writer.pending() >= CHUNK_MAX_PATTERNS
+            || self.last_flush.elapsed() >= CHUNK_MAX_AGE
         {
             // A synchronous fsync inside the engine: a few milliseconds every quarter second,
             // and the pattern must not count as done before it is on disk.
@@ -1078,10 +1113,11 @@ pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
 pub fn plan_from_request(
     req: &SimulateRequest,
     scene: Scene,
+    layout: crate::imaging::layout::Layout,
     request: serde_json::Value,
     idempotency_key: Option<String>,
 ) -> Result<RunPlan, crate::Error> {
-    let prepared = run::prepare(req, scene)?;
+    let prepared = run::prepare_built(req, scene, layout)?;
     Ok(RunPlan {
         request,
         prepared,

@@ -139,10 +139,18 @@ fn get<T: serde::de::DeserializeOwned>(
 }
 
 /// Parses and validates a run request; every invalid field gets its own entry.
+/// A request that passed validation.
+struct ParsedRequest {
+    req: SimulateRequest,
+    scene: Scene,
+    layout: crate::imaging::layout::Layout,
+    normalised: serde_json::Value,
+}
+
 fn parse_request(
     state: &AppState,
     body: &serde_json::Value,
-) -> Result<(SimulateRequest, Scene, serde_json::Value), Vec<FieldError>> {
+) -> Result<ParsedRequest, Vec<FieldError>> {
     let config = state.config();
     let mut errors = Vec::new();
     let Some(obj) = body.as_object() else {
@@ -288,7 +296,7 @@ fn parse_request(
     if let Err(e) = bin_settings.validate() {
         errors.push(field("bins", e.to_string()));
     }
-    let layout = match layout {
+    let built = match layout {
         Some(l) => match l.build() {
             Ok(built) => {
                 if built.len() as u64 > u64::from(config.layouts.max_cells) {
@@ -301,7 +309,7 @@ fn parse_request(
                         ),
                     ));
                 }
-                Some(l)
+                Some((l, built))
             }
             Err(e) => {
                 errors.push(field(&format!("layout.{}", e.parameter), e.message));
@@ -310,7 +318,7 @@ fn parse_request(
         },
         None => None,
     };
-    let (Some(layout), Some(method), true) = (layout, method, errors.is_empty()) else {
+    let (Some((layout, built)), Some(method), true) = (built, method, errors.is_empty()) else {
         return Err(errors);
     };
     let normalised = serde_json::json!({
@@ -346,7 +354,12 @@ fn parse_request(
         faults,
         out: std::path::PathBuf::new(),
     };
-    Ok((req, scene, normalised))
+    Ok(ParsedRequest {
+        req,
+        scene,
+        layout: built,
+        normalised,
+    })
 }
 
 fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
@@ -439,8 +452,20 @@ pub async fn post_run(
             message: "expected an object".into(),
         });
     }
-    let (req, scene, normalised) =
-        parse_request(&state, &value).map_err(|errors| ApiError::InvalidRequest { errors })?;
+    // Building a layout is tens of milliseconds of CPU: off the async threads.
+    let parse_state = state.clone();
+    let parsed = tokio::task::spawn_blocking(move || parse_request(&parse_state, &value))
+        .await
+        .map_err(|e| ApiError::Internal {
+            message: format!("request validation panicked: {e}"),
+        })?
+        .map_err(|errors| ApiError::InvalidRequest { errors })?;
+    let ParsedRequest {
+        req,
+        scene,
+        layout,
+        normalised,
+    } = parsed;
     if let Some(k) = &key {
         if let Some(existing) = state
             .runs()
@@ -459,7 +484,7 @@ pub async fn post_run(
             });
         }
     }
-    let plan = plan_from_request(&req, scene, normalised, key).map_err(|e| match e {
+    let plan = plan_from_request(&req, scene, layout, normalised, key).map_err(|e| match e {
         crate::Error::Invalid { field: f, message } => ApiError::InvalidRequest {
             errors: vec![field(&f, message)],
         },
