@@ -61,12 +61,22 @@ impl StopReason {
 pub struct RunControl {
     reason: AtomicU8,
     wake: Notify,
+    /// A plain flag (the CLI's Ctrl-C) that counts as a shutdown; seen between patterns.
+    flag: Option<Arc<AtomicBool>>,
 }
 
 impl RunControl {
     /// A control with no stop requested.
     pub fn new() -> Arc<Self> {
         Arc::new(Self::default())
+    }
+
+    /// A control that also stops (as a shutdown) once `flag` is set.
+    pub fn with_flag(flag: Arc<AtomicBool>) -> Arc<Self> {
+        Arc::new(Self {
+            flag: Some(flag),
+            ..Self::default()
+        })
     }
 
     /// Asks the run to stop, aborting the device step in flight.
@@ -79,7 +89,12 @@ impl RunControl {
 
     /// The stop asked for, if any.
     pub fn reason(&self) -> Option<StopReason> {
-        StopReason::from_code(self.reason.load(Ordering::SeqCst))
+        StopReason::from_code(self.reason.load(Ordering::SeqCst)).or_else(|| {
+            self.flag
+                .as_ref()
+                .filter(|f| f.load(Ordering::Relaxed))
+                .map(|_| StopReason::Shutdown)
+        })
     }
 
     /// Completes once a stop has been asked for.
@@ -248,8 +263,8 @@ async fn step<T, E: std::fmt::Display>(
     result.map_err(StepError::Device)
 }
 
-/// Runs `plan` on `rig` over `layout`. `stop` is polled between patterns; `on_pattern` sees each
-/// histogram as soon as it is received.
+/// Runs `plan` on `rig` over `layout`. `stop` is checked between patterns (a step in flight
+/// finishes first); `on_pattern` sees each histogram as soon as it is received.
 pub async fn acquire(
     rig: &mut Rig,
     layout: &Layout,
@@ -257,22 +272,9 @@ pub async fn acquire(
     stop: Arc<AtomicBool>,
     on_pattern: impl FnMut(usize, &Histogram) + Send,
 ) -> AcquisitionOutcome {
-    let control = RunControl::new();
-    let watcher = {
-        let control = control.clone();
-        tokio::spawn(async move {
-            // Polling keeps the old flag interface; 5 ms is far below any pattern's duration
-            // that matters to a person pressing Ctrl-C.
-            while !stop.load(Ordering::Relaxed) {
-                tokio::time::sleep(Duration::from_millis(5)).await;
-            }
-            control.stop(StopReason::Shutdown);
-        })
-    };
+    let control = RunControl::with_flag(stop);
     let mut sink = on_pattern;
-    let outcome = acquire_with(rig, layout, plan, &control, &mut sink, &|| Ok(())).await;
-    watcher.abort();
-    outcome
+    acquire_with(rig, layout, plan, &control, &mut sink, &|| Ok(())).await
 }
 
 /// Runs `plan` on `rig` over `layout` under `control`. Every histogram goes to `sink`, and a

@@ -332,10 +332,26 @@ pub fn prepare(req: &SimulateRequest, scene: Scene) -> Result<PreparedRun> {
 /// milliseconds; callers that built it to check it need not build it twice).
 pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Result<PreparedRun> {
     let m = validate_request(req, layout.len())?;
-    if req.backend == Backend::Sim && !req.faults.is_empty() {
+    if req.backend == Backend::Sim
+        && req
+            .faults
+            .iter()
+            .any(|f| f.fault != r3dcgi_sim::faults::Fault::EnginePanic)
+    {
         return Err(Error::invalid(
             "inject",
-            "faults are injected into the emulators: use the emulated backend",
+            "faults other than engine-panic are injected into the emulators: use --backend emulated",
+        ));
+    }
+    if req.backend == Backend::Emulated
+        && req
+            .faults
+            .iter()
+            .any(|f| f.fault == r3dcgi_sim::faults::Fault::EnginePanic)
+    {
+        return Err(Error::invalid(
+            "inject",
+            "engine-panic acts on the simulated devices: use --backend sim",
         ));
     }
     let pulser = PulserSettings {
@@ -397,7 +413,8 @@ pub async fn open_sim_rig(
         &hints,
         prepared.plan.bins,
     )?;
-    let world = SimWorld::new(model, prepared.spec.noise_seed, prepared.spec.timing);
+    let world = SimWorld::new(model, prepared.spec.noise_seed, prepared.spec.timing)
+        .with_faults(FaultPlan::new(faults));
     match backend {
         Backend::Sim => Ok((world.rig(), None)),
         Backend::Emulated => {

@@ -874,3 +874,29 @@ async fn the_hardware_backend_starts_without_its_devices_and_refuses_runs_until_
         .is_some_and(|e| e.contains("pulser")));
     d.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panicking_engine_leaves_the_rig_safe_and_every_measured_histogram_stored() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = Daemon::start(config(&dir.path().join("data"))).await;
+    let id = d
+        .post_run(
+            &json!({"layout": retina_8x40(), "sampling_ratio": 0.5, "inject": ["engine-panic@30"]}),
+        )
+        .await;
+    let run = d.wait_end(&id).await;
+    assert_eq!(run["state"], "failed", "{run}");
+    assert_eq!(run["error"]["device"], "engine");
+    assert_eq!(run["error"]["kind"], "panic");
+    assert_eq!(run["summary"]["patterns_completed"], 30);
+    assert_eq!(run["summary"]["safety"]["laser_disarmed"], true);
+    assert_eq!(run["summary"]["safety"]["dmd_parked"], true);
+    let h = bytes(&d, &format!("/v1/runs/{id}/histograms.npy")).await;
+    assert!(h.len() > 30 * 1024 * 4);
+    // The daemon goes on.
+    let next = d
+        .post_run(&json!({"layout": retina_8x40(), "sampling_ratio": 0.1}))
+        .await;
+    assert_eq!(d.wait_end(&next).await["state"], "succeeded");
+    d.stop().await;
+}

@@ -60,6 +60,7 @@ struct Acquisition {
 pub struct SimWorld {
     inner: Arc<Mutex<World>>,
     timing: SimTiming,
+    faults: crate::faults::FaultPlan,
 }
 
 impl SimWorld {
@@ -79,7 +80,16 @@ impl SimWorld {
                 pulses_emitted: 0,
             })),
             timing,
+            faults: crate::faults::FaultPlan::none(),
         }
+    }
+
+    /// The same world with faults for the simulated devices (only
+    /// [`Fault::EnginePanic`](crate::faults::Fault::EnginePanic) acts on them; the emulators take
+    /// their own plan).
+    pub fn with_faults(mut self, faults: crate::faults::FaultPlan) -> Self {
+        self.faults = faults;
+        self
     }
 
     fn lock(&self) -> MutexGuard<'_, World> {
@@ -400,6 +410,14 @@ impl BucketDetector for SimDetector {
     }
 
     async fn end_pattern(&mut self, pattern: u64) -> Result<Histogram, DetectorError> {
+        if self
+            .world
+            .faults
+            .due(&[crate::faults::Fault::EnginePanic], pattern)
+            .is_some()
+        {
+            panic!("injected fault engine-panic at pattern {pattern}");
+        }
         self.world.pause(REALISTIC_READOUT).await;
         self.world
             .detector_end(pattern)

@@ -1,4 +1,5 @@
-//! Fault injection for the emulators: what goes wrong, and at which pattern.
+//! Fault injection for the emulators (and one for the simulated devices): what goes wrong, and
+//! at which pattern.
 //!
 //! Each emulator counts its own per-pattern operations (the D4100 its frame uploads, the pulser
 //! its triggers, the detector its histograms) and asks the plan whether a fault is due. A fault
@@ -34,11 +35,15 @@ pub enum Fault {
     TbdSaturate,
     /// The detector does not send one frame.
     TbdTimeout,
+    /// The simulated detector panics while reading one pattern: a stand-in for a bug, so the
+    /// daemon's panic path (rig made safe, stored histograms kept) can be exercised. Simulated
+    /// backend only.
+    EnginePanic,
 }
 
 impl Fault {
     /// Every fault with its command-line name.
-    pub const ALL: [(Fault, &'static str); 12] = [
+    pub const ALL: [(Fault, &'static str); 13] = [
         (Fault::UsbDisconnect, "usb-disconnect"),
         (Fault::UsbTimeout, "usb-timeout"),
         (Fault::UsbStall, "usb-stall"),
@@ -51,6 +56,7 @@ impl Fault {
         (Fault::TbdDrop, "tbd-drop"),
         (Fault::TbdSaturate, "tbd-saturate"),
         (Fault::TbdTimeout, "tbd-timeout"),
+        (Fault::EnginePanic, "engine-panic"),
     ];
 
     /// The command-line name.

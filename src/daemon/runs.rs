@@ -970,6 +970,15 @@ impl DaemonSink {
     }
 }
 
+impl Drop for DaemonSink {
+    /// Whatever ends the engine, a panic included, the histograms it measured reach the disk.
+    fn drop(&mut self) {
+        if let Err(e) = self.flush() {
+            tracing::error!(run = %self.id, "final chunk: {}", e.message);
+        }
+    }
+}
+
 impl PatternSink for DaemonSink {
     fn pattern(&mut self, _m: usize, bits: &[u64], h: &Histogram) -> Result<(), RunError> {
         self.writer

@@ -223,11 +223,23 @@ fn parse_request(
             Err(e) => errors.push(field(&format!("inject[{i}]"), e.to_string())),
         }
     }
-    if !faults.is_empty() && config.backend != BackendChoice::Emulated {
+    let misplaced = faults.iter().find(|f: &&Injection| {
+        if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
+            config.backend != BackendChoice::Sim
+        } else {
+            config.backend != BackendChoice::Emulated
+        }
+    });
+    if let Some(f) = misplaced {
         errors.push(field(
             "inject",
             format!(
-                "faults are injected into the emulators; this daemon runs the {} backend",
+                "{f} needs the {} backend; this daemon runs the {} backend",
+                if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
+                    "sim"
+                } else {
+                    "emulated"
+                },
                 config.backend.as_str()
             ),
         ));
