@@ -1,5 +1,5 @@
-//! Benchmarks behind `r3dcgi bench ...`. Their figures go into notes and the README, never into
-//! test assertions: wall-clock speed depends on the machine.
+//! `r3dcgi bench daemon`: request latency of the daemon while clients poll and follow a run,
+//! the time from POST to the first stored pattern, and the make-safe latency.
 
 use crate::daemon::config::{AuthConfig, Token};
 use crate::daemon::{self, AppState, Config};
