@@ -9,7 +9,7 @@
 //! everything measured up to then is kept.
 
 use crate::imaging::layout::Layout;
-use crate::imaging::patterns::{bernoulli_pattern, render_frame, PatternSet};
+use crate::imaging::patterns::{pattern_bits, render_frame, PatternFamily, PatternSet};
 use r3dcgi_drivers::{
     BinSettings, DeviceRole, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig, SafetyReport,
 };
@@ -159,6 +159,9 @@ pub struct AcquisitionPlan {
     pub patterns: usize,
     /// Pattern seed.
     pub seed: u64,
+    /// Which patterns to project; pattern `m` is `pattern_bits(family, seed, m, ..)`, so a run
+    /// folder's `patterns.npy` can be regenerated from the spec.
+    pub family: PatternFamily,
     /// Pulser settings (software trigger, one burst per pattern).
     pub pulser: PulserSettings,
     /// Histogram time axis.
@@ -407,7 +410,7 @@ async fn run_patterns(
     let mut bits = vec![0u64; words];
     let mut next_bits = vec![0u64; words];
     let mut frame = DmdFrame::dark();
-    bernoulli_pattern(plan.seed, 0, layout.len(), &mut bits);
+    pattern_bits(plan.family, plan.seed, 0, layout.len(), &mut bits);
     render_frame(layout, &bits, &mut frame);
     step(
         control,
@@ -458,7 +461,13 @@ async fn run_patterns(
         .await?;
         let has_next = m + 1 < plan.patterns;
         if has_next {
-            bernoulli_pattern(plan.seed, m as u64 + 1, layout.len(), &mut next_bits);
+            pattern_bits(
+                plan.family,
+                plan.seed,
+                m as u64 + 1,
+                layout.len(),
+                &mut next_bits,
+            );
             render_frame(layout, &next_bits, &mut frame);
         }
         // The burst and read-out of pattern m overlap the upload of pattern m + 1.

@@ -3,6 +3,7 @@
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use r3dcgi::imaging::layout::{LayoutSpec, DEFAULT_CARTESIAN_RADIUS_MM};
+use r3dcgi::imaging::patterns::PatternFamily;
 use r3dcgi::imaging::recon::Method;
 use r3dcgi::run::{self, SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE};
 use r3dcgi_drivers::BinSettings;
@@ -82,6 +83,25 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Reconstruction time against image error for every layout, sampling ratio and method
+    /// (writes speed_error.csv, .md and .png).
+    SpeedError {
+        /// Scene: a built-in name or a scene JSON file.
+        #[arg(long, default_value = "pentagram")]
+        scene: String,
+        /// Folder for speed_error.csv, speed_error.md and speed_error.png.
+        #[arg(long, default_value = "out/speed-error")]
+        out: PathBuf,
+        /// Timed repeats per reconstruction (the median is reported; at least 5 for the README).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Pattern seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Request latency while clients poll and follow a run, POST-to-first-pattern time and
     /// make-safe latency, against an in-process daemon on the simulator.
     Daemon {
@@ -171,6 +191,8 @@ enum LayoutKind {
 enum MethodArg {
     Gi,
     Dgi,
+    Cgls,
+    Tv,
 }
 
 impl From<MethodArg> for Method {
@@ -178,6 +200,8 @@ impl From<MethodArg> for Method {
         match m {
             MethodArg::Gi => Method::Gi,
             MethodArg::Dgi => Method::Dgi,
+            MethodArg::Cgls => Method::Cgls,
+            MethodArg::Tv => Method::Tv,
         }
     }
 }
@@ -192,6 +216,23 @@ enum BackendArg {
 enum TimingArg {
     Fast,
     Realistic,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PatternsArg {
+    Bernoulli,
+    Complementary,
+    Hadamard,
+}
+
+impl From<PatternsArg> for PatternFamily {
+    fn from(p: PatternsArg) -> Self {
+        match p {
+            PatternsArg::Bernoulli => PatternFamily::Bernoulli,
+            PatternsArg::Complementary => PatternFamily::Complementary,
+            PatternsArg::Hadamard => PatternFamily::Hadamard,
+        }
+    }
 }
 
 #[derive(Args, Clone)]
@@ -293,6 +334,10 @@ struct SimulateArgs {
     /// Seed of the patterns (and, derived, of the detector noise).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Pattern family: `bernoulli` (independent random bits), `complementary` (each random
+    /// pattern followed by its complement) or `hadamard` (Walsh-Hadamard rows in sequency order).
+    #[arg(long, value_enum, default_value = "bernoulli")]
+    patterns: PatternsArg,
     /// Reconstruction method.
     #[arg(long, value_enum, default_value = "gi")]
     method: MethodArg,
@@ -563,6 +608,13 @@ fn main() -> ExitCode {
 
 fn bench(command: BenchCommand) -> ExitCode {
     match command {
+        BenchCommand::SpeedError {
+            scene,
+            out,
+            repeats,
+            seed,
+            json,
+        } => bench_speed_error(scene, out, repeats, seed, json),
         BenchCommand::Daemon {
             clients,
             poll_ms,
@@ -639,6 +691,76 @@ fn bench(command: BenchCommand) -> ExitCode {
             }
         }
     }
+}
+
+fn bench_speed_error(
+    scene: String,
+    out: PathBuf,
+    repeats: usize,
+    seed: u64,
+    json: bool,
+) -> ExitCode {
+    use r3dcgi::bench::speed_error as se;
+    if repeats == 0 {
+        return usage_error("--repeats must be at least 1");
+    }
+    let options = se::SpeedErrorOptions {
+        scene,
+        repeats,
+        seed,
+        ..se::SpeedErrorOptions::default()
+    };
+    let machine = se::machine_description();
+    eprintln!("machine: {machine}");
+    let total = options.layouts.len() * options.ratios.len() * options.methods.len();
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} reconstructions {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let runtime = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => return runtime_error(format!("cannot start the runtime: {e}")),
+    };
+    let progress_bar = bar.clone();
+    let rows = match runtime.block_on(se::speed_error(&options, move |done, _| {
+        progress_bar.set_position(done as u64)
+    })) {
+        Ok(r) => r,
+        Err(e) => {
+            bar.abandon();
+            return library_error(&e);
+        }
+    };
+    bar.finish_and_clear();
+    if let Err(e) = std::fs::create_dir_all(&out) {
+        return runtime_error(format!("{}: {e}", out.display()));
+    }
+    let writes = [
+        (out.join("speed_error.csv"), se::to_csv(&rows)),
+        (out.join("speed_error.md"), se::to_markdown(&rows, &machine)),
+    ];
+    for (path, text) in &writes {
+        if let Err(e) = std::fs::write(path, text) {
+            return runtime_error(format!("{}: {e}", path.display()));
+        }
+    }
+    if let Err(e) = se::plot(&rows, &out.join("speed_error.png")) {
+        return library_error(&e);
+    }
+    if json {
+        outln!(
+            "{}",
+            serde_json::to_string_pretty(&rows).unwrap_or_default()
+        );
+    } else {
+        outln!("{}", se::to_markdown(&rows, &machine));
+        outln!("wrote {}", out.display());
+    }
+    ExitCode::SUCCESS
 }
 
 /// A fresh scratch directory for a benchmark's daemon data.
@@ -737,6 +859,7 @@ fn simulate(args: SimulateArgs) -> ExitCode {
         layout,
         sampling_ratio: args.sampling_ratio,
         seed: args.seed,
+        patterns: args.patterns.into(),
         method: args.method.into(),
         pulses_per_pattern: args.pulses_per_pattern,
         repetition_rate_hz: args.repetition_rate_hz,

@@ -120,3 +120,109 @@ pub fn write_layout(path: &Path, layout: &Layout, side: usize) -> Result<()> {
     }
     write_png(path, side, side, png::ColorType::Rgb, &data)
 }
+
+/// The font every chart uses, shipped with the crate so a chart looks the same on every machine
+/// (DejaVu Sans; licence in `assets/fonts/LICENSE-DejaVu.txt`).
+const CHART_FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+
+fn register_chart_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if plotters::style::register_font(
+            "sans-serif",
+            plotters::style::FontStyle::Normal,
+            CHART_FONT,
+        )
+        .is_err()
+        {
+            tracing::warn!("the chart font could not be loaded; charts will have no text");
+        }
+    });
+}
+
+/// Draws reconstruction time (log axis) against `snr_db`, one curve per (method, layout)
+/// through its sampling ratios, into a PNG.
+pub fn plot_speed_error(
+    rows: &[crate::bench::speed_error::SpeedErrorRow],
+    path: &Path,
+) -> Result<()> {
+    use plotters::prelude::*;
+    register_chart_font();
+    let io = |e: String| Error::Io {
+        path: path.display().to_string(),
+        message: e,
+    };
+    let points: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| r.snr_db.map(|s| (r.seconds.max(1e-7), s)))
+        .collect();
+    let (x_min, x_max) = points
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(a, b), (x, _)| {
+            (a.min(*x), b.max(*x))
+        });
+    let (y_min, y_max) = points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| {
+            (a.min(*y), b.max(*y))
+        });
+    let (x_min, x_max) = if points.is_empty() {
+        (1e-4, 1.0)
+    } else {
+        (x_min / 1.5, x_max * 1.5)
+    };
+    let (y_min, y_max) = if points.is_empty() {
+        (0.0, 1.0)
+    } else {
+        (y_min - 1.0, y_max + 1.0)
+    };
+    let root = BitMapBackend::new(path, (1200, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| io(e.to_string()))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Reconstruction time against snr_db", ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(64)
+        .build_cartesian_2d((x_min..x_max).log_scale(), y_min..y_max)
+        .map_err(|e| io(e.to_string()))?;
+    chart
+        .configure_mesh()
+        .x_desc("median reconstruction time (s, log)")
+        .y_desc("snr_db (dB)")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| io(e.to_string()))?;
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for r in rows {
+        let Some(snr) = r.snr_db else { continue };
+        let key = format!("{} {}", r.method.as_str(), r.layout);
+        let point = (r.seconds.max(1e-7), snr);
+        match series.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(point),
+            None => series.push((key, vec![point])),
+        }
+    }
+    for (i, (key, pts)) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+            .map_err(|e| io(e.to_string()))?
+            .label(key.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+            .map_err(|e| io(e.to_string()))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 12))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| io(e.to_string()))?;
+    root.present().map_err(|e| io(e.to_string()))?;
+    Ok(())
+}

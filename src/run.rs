@@ -142,6 +142,8 @@ pub struct SimulateRequest {
     pub sampling_ratio: f64,
     /// Pattern seed (noise seed derives from it).
     pub seed: u64,
+    /// Which patterns the DMD projects.
+    pub patterns: PatternFamily,
     /// Reconstruction method.
     pub method: Method,
     /// Laser pulses per pattern.
@@ -367,7 +369,7 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         layout: layout.resolved_spec(),
         sampling_ratio: req.sampling_ratio,
         patterns: m,
-        pattern_family: PatternFamily::Bernoulli,
+        pattern_family: req.patterns,
         seed: req.seed,
         noise_seed: noise_seed(req.seed),
         method: req.method,
@@ -383,6 +385,7 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
     let plan = AcquisitionPlan {
         patterns: m,
         seed: req.seed,
+        family: req.patterns,
         pulser,
         bins: req.bins,
     };
@@ -431,6 +434,18 @@ pub async fn open_sim_rig(
     }
 }
 
+/// The detector's histograms as one pattern-major block, with their saturation flags.
+pub fn histogram_set(histograms: &[r3dcgi_drivers::Histogram], bins: usize) -> HistogramSet {
+    HistogramSet {
+        bins,
+        counts: histograms
+            .iter()
+            .flat_map(|h| h.counts.iter().copied())
+            .collect(),
+        saturated: histograms.iter().map(|h| h.saturated).collect(),
+    }
+}
+
 /// Writes the raw data, the reconstruction and `summary.json` of an acquisition into `dir`.
 pub fn write_results(
     dir: &Path,
@@ -439,15 +454,7 @@ pub fn write_results(
     simulate_s: f64,
     started: Instant,
 ) -> Result<Summary> {
-    let histograms = HistogramSet {
-        bins: prepared.plan.bins.bins as usize,
-        counts: outcome
-            .histograms
-            .iter()
-            .flat_map(|h| h.counts.iter().copied())
-            .collect(),
-        saturated: outcome.histograms.iter().map(|h| h.saturated).collect(),
-    };
+    let histograms = histogram_set(&outcome.histograms, prepared.plan.bins.bins as usize);
     write_raw(dir, &outcome.patterns, &histograms)?;
     let spec = &prepared.spec;
     let (slices, reconstruct_s) = reconstruct_and_write(

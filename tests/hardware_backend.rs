@@ -326,6 +326,7 @@ async fn an_acquisition_runs_through_the_proxies() {
     let plan = AcquisitionPlan {
         patterns: PATTERNS,
         seed: 5,
+        family: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
         pulser: pulser_settings(1),
         bins: bins(),
     };

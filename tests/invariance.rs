@@ -107,6 +107,7 @@ fn simulated_log_polar(rotation_deg: f64, scale: f64, seed: u64) -> Array2<f64> 
         layout: layout_spec(),
         sampling_ratio: SAMPLING_RATIO,
         seed,
+        patterns: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
         method: Method::Gi,
         pulses_per_pattern: PULSES_PER_PATTERN,
         repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,

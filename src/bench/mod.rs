@@ -2,5 +2,7 @@
 //! test assertions: wall-clock speed depends on the machine.
 
 pub mod daemon;
+pub mod speed_error;
+pub mod throughput;
 
 pub use daemon::{daemon_latency, BenchError, DaemonBenchOptions, DaemonBenchReport, Latency};

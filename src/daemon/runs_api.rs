@@ -6,6 +6,7 @@ use super::problem::{ApiError, FieldError, Problem};
 use super::runs::{plan_from_request, request_digest, RunView, SafetyStopReport, StartError};
 use super::AppState;
 use crate::imaging::layout::LayoutSpec;
+use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
 use crate::run::{Backend, SimulateRequest, DEFAULT_IMAGE_SIZE};
 use crate::storage::{self, RunState};
@@ -41,6 +42,9 @@ pub struct RunRequest {
     pub sampling_ratio: Option<f64>,
     /// Pattern seed; the simulator's noise seed derives from it (default 1).
     pub seed: Option<u64>,
+    /// Pattern family: `bernoulli`, `complementary` (each Bernoulli pattern followed by its
+    /// complement) or `hadamard` (Walsh-Hadamard rows); default `bernoulli`.
+    pub patterns: Option<String>,
     /// Laser pulses per pattern (default 1).
     pub pulses_per_pattern: Option<u32>,
     /// Pulse repetition rate in a burst, Hz (default 10000).
@@ -66,6 +70,7 @@ const REQUEST_FIELDS: &[&str] = &[
     "layout",
     "sampling_ratio",
     "seed",
+    "patterns",
     "pulses_per_pattern",
     "repetition_rate_hz",
     "pulse_energy_j",
@@ -184,6 +189,15 @@ fn parse_request(
     };
     let sampling_ratio: f64 = get(obj, "sampling_ratio", "a number", &mut errors).unwrap_or(0.5);
     let seed: u64 = get(obj, "seed", "a non-negative integer", &mut errors).unwrap_or(1);
+    let patterns_name: Option<String> = get(obj, "patterns", "a string", &mut errors);
+    let patterns = match patterns_name.as_deref().map(str::parse::<PatternFamily>) {
+        None => Some(PatternFamily::Bernoulli),
+        Some(Ok(family)) => Some(family),
+        Some(Err(e)) => {
+            errors.push(field("patterns", e));
+            None
+        }
+    };
     let pulses: u32 =
         get(obj, "pulses_per_pattern", "a positive integer", &mut errors).unwrap_or(1);
     let rate: f64 = get(obj, "repetition_rate_hz", "a number", &mut errors)
@@ -196,14 +210,10 @@ fn parse_request(
     let offset_ns: f64 = get(obj, "offset_ns", "a number", &mut errors).unwrap_or(0.0);
     let method_name: String =
         get(obj, "method", "a string", &mut errors).unwrap_or_else(|| "gi".to_owned());
-    let method = match method_name.as_str() {
-        "gi" => Some(Method::Gi),
-        "dgi" => Some(Method::Dgi),
-        other => {
-            errors.push(field(
-                "method",
-                format!("expected gi or dgi, not `{other}`"),
-            ));
+    let method = match method_name.parse::<Method>() {
+        Ok(method) => Some(method),
+        Err(e) => {
+            errors.push(field("method", e));
             None
         }
     };
@@ -330,13 +340,16 @@ fn parse_request(
         },
         None => None,
     };
-    let (Some((layout, built)), Some(method), true) = (built, method, errors.is_empty()) else {
+    let (Some((layout, built)), Some(method), Some(patterns), true) =
+        (built, method, patterns, errors.is_empty())
+    else {
         return Err(errors);
     };
     let normalised = serde_json::json!({
         "layout": layout,
         "sampling_ratio": sampling_ratio,
         "seed": seed,
+        "patterns": patterns.as_str(),
         "pulses_per_pattern": pulses,
         "repetition_rate_hz": rate,
         "pulse_energy_j": scene.laser.pulse_energy_j,
@@ -352,6 +365,7 @@ fn parse_request(
         layout,
         sampling_ratio,
         seed,
+        patterns,
         method,
         pulses_per_pattern: pulses,
         repetition_rate_hz: rate,

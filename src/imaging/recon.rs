@@ -1,5 +1,6 @@
 //! Reconstruction: depth slices from the pattern-summed histogram, then per slice the paper's
-//! correlation (Eqs. 15/16) or differential GI, flat-fielded into reflectivity estimates.
+//! correlation (Eqs. 15/16), differential GI, or a least-squares solve (CGLS on the cells, or
+//! TV-regularised on a grid; see [`super::solvers`]), flat-fielded into reflectivity estimates.
 //!
 //! The paper writes `G = <B R> - <B><R>`; computed that way from running sums, a bucket with a
 //! large pedestal loses every digit of its small modulation. Here the bucket is centred first
@@ -8,6 +9,7 @@
 
 use super::layout::Layout;
 use super::patterns::PatternSet;
+use super::solvers::{cgls, tv, CellGrid, CellProblem, CglsOptions, SolveDiagnostics, TvOptions};
 use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::physics::{
     beam_radius_mm, detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
@@ -24,14 +26,25 @@ pub enum Method {
     Gi,
     /// Differential GI: removes the part of the bucket explained by each pattern's total power.
     Dgi,
+    /// Least squares on the cells with a free background offset, by CGLS stopped at the Poisson
+    /// noise level.
+    Cgls,
+    /// Total-variation-regularised least squares on a Cartesian grid behind the cells (FISTA),
+    /// weight set from the noise level.
+    Tv,
 }
 
 impl Method {
+    /// Every method, in the order help texts list them.
+    pub const ALL: [Method; 4] = [Method::Gi, Method::Dgi, Method::Cgls, Method::Tv];
+
     /// Name as used on the command line and in JSON.
     pub fn as_str(self) -> &'static str {
         match self {
             Method::Gi => "gi",
             Method::Dgi => "dgi",
+            Method::Cgls => "cgls",
+            Method::Tv => "tv",
         }
     }
 }
@@ -39,11 +52,13 @@ impl Method {
 impl std::str::FromStr for Method {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "gi" => Ok(Method::Gi),
-            "dgi" => Ok(Method::Dgi),
-            other => Err(format!("unknown method `{other}`; use gi or dgi")),
-        }
+        Method::ALL
+            .into_iter()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Method::ALL.iter().map(|m| m.as_str()).collect();
+                format!("unknown method `{s}`; use one of {}", names.join(", "))
+            })
     }
 }
 
@@ -245,8 +260,12 @@ pub struct SliceResult {
     pub patterns_used: usize,
     /// Patterns dropped because the detector saturated inside the slice.
     pub patterns_saturated: usize,
-    /// Cells never modulated by the used patterns (lit in all or none); their estimate is 0.
+    /// Cells never modulated by the used patterns (lit in all or none); their estimate is 0,
+    /// except for `tv`, which fills them from their neighbours on the grid.
     pub unmodulated_cells: usize,
+    /// For the iterative methods: iterations, final residual and why they stopped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub solver: Option<SolveDiagnostics>,
 }
 
 /// What a reconstruction needs beyond the data.
@@ -277,6 +296,9 @@ pub fn reconstruct(
     let m = patterns.len().min(histograms.len());
     let sigma = return_sigma_s(settings.scene);
     let windows = detect_slices(histograms, settings.bins, sigma, settings.max_slices);
+    // The grid map depends on the layout only: one for all slices.
+    let grid = (settings.method == Method::Tv && !windows.is_empty())
+        .then(|| CellGrid::new(settings.layout, CellGrid::default_side(settings.layout)));
     windows
         .into_iter()
         .map(|w| {
@@ -284,11 +306,21 @@ pub fn reconstruct(
             let a = settings.bins.offset_s + w.first_bin as f64 * settings.bins.bin_width_s;
             let b = settings.bins.offset_s + w.end_bin as f64 * settings.bins.bin_width_s;
             let fraction = gaussian_fraction(w.centroid_s, sigma, a, b).max(1e-12);
-            reconstruct_slice(settings, patterns, histograms, m, w, &ff, fraction)
+            reconstruct_slice(
+                settings,
+                patterns,
+                histograms,
+                m,
+                w,
+                &ff,
+                fraction,
+                grid.as_ref(),
+            )
         })
         .collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn reconstruct_slice(
     settings: &ReconSettings<'_>,
     patterns: &PatternSet,
@@ -297,6 +329,7 @@ fn reconstruct_slice(
     window: SliceWindow,
     flat: &[f64],
     fraction: f64,
+    grid: Option<&CellGrid>,
 ) -> SliceResult {
     let n = patterns.cells();
     let mut used = Vec::with_capacity(m);
@@ -323,6 +356,7 @@ fn reconstruct_slice(
         patterns_used: used.len(),
         patterns_saturated: saturated,
         unmodulated_cells: unmod,
+        solver: None,
     };
     if used.len() < 2 {
         let why = if saturated > 0 {
@@ -369,6 +403,7 @@ fn reconstruct_slice(
     }
     let k = f64::from(settings.pulses_per_pattern) * fraction;
     let mut out = vec![0f64; n];
+    let mut solver = None;
     match settings.method {
         Method::Gi => {
             for c in 0..n {
@@ -398,6 +433,27 @@ fn reconstruct_slice(
                 }
             }
         }
+        Method::Cgls | Method::Tv => {
+            let problem = CellProblem::new(patterns, &used, &bucket, flat, k);
+            let solution = if settings.method == Method::Cgls {
+                cgls(&problem, &CglsOptions::default())
+            } else {
+                let own;
+                let grid = match grid {
+                    Some(g) => g,
+                    None => {
+                        own =
+                            CellGrid::new(settings.layout, CellGrid::default_side(settings.layout));
+                        &own
+                    }
+                };
+                tv(&problem, grid, &TvOptions::default())
+            };
+            if solution.cells.len() == n {
+                out = solution.cells;
+            }
+            solver = Some(solution.diagnostics);
+        }
     }
     SliceResult {
         window,
@@ -406,6 +462,7 @@ fn reconstruct_slice(
         patterns_used: used.len(),
         patterns_saturated: saturated,
         unmodulated_cells: unmodulated,
+        solver,
     }
 }
 
@@ -490,7 +547,7 @@ mod tests {
             method: Method::Gi,
             max_slices: 4,
         };
-        let r = reconstruct_slice(&settings, &p, &h, 4000, w, &flat, 1.0);
+        let r = reconstruct_slice(&settings, &p, &h, 4000, w, &flat, 1.0, None);
         assert!(r.empty_reason.is_none());
         let m = super::super::metrics::image_metrics(&r.cells, &rho);
         assert!(m.snr_db.expect("truth") > 10.0, "{m:?}");

@@ -32,6 +32,7 @@ pub fn request(
         layout,
         sampling_ratio,
         seed,
+        patterns: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
         method: Method::Gi,
         pulses_per_pattern: 1,
         repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
