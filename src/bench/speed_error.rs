@@ -63,7 +63,7 @@ impl Default for SpeedErrorOptions {
             scene: "pentagram".into(),
             layouts: default_layouts(),
             ratios: DEFAULT_RATIOS.to_vec(),
-            methods: vec![Method::Gi, Method::Dgi],
+            methods: Method::ALL.to_vec(),
             repeats: 5,
             seed: 1,
             patterns: PatternFamily::Bernoulli,

@@ -43,7 +43,7 @@ pub struct RunRequest {
     /// Pattern seed; the simulator's noise seed derives from it (default 1).
     pub seed: Option<u64>,
     /// Pattern family: `bernoulli`, `complementary` (each Bernoulli pattern followed by its
-    /// complement) or `hadamard` (Walsh-Hadamard rows); default `bernoulli`.
+    /// complement) or `hadamard` (Walsh-Hadamard rows in sequency order); default `bernoulli`.
     pub patterns: Option<String>,
     /// Laser pulses per pattern (default 1).
     pub pulses_per_pattern: Option<u32>,
@@ -58,7 +58,7 @@ pub struct RunRequest {
     pub bin_width_ps: Option<f64>,
     /// Start of bin 0 after the pulse, ns (default 0).
     pub offset_ns: Option<f64>,
-    /// `gi` or `dgi` (default `gi`).
+    /// `gi`, `dgi`, `cgls` or `tv` (default `gi`).
     pub method: Option<String>,
     /// Side of the slice images (default 64).
     pub image_size: Option<usize>,

@@ -9,7 +9,7 @@
 //! - `complementary`: pattern `2j` is Bernoulli pattern `j`, pattern `2j + 1` its complement, so
 //!   every pair is one ±1 measurement and the bucket's pedestal cancels within a pair.
 //! - `hadamard`: rows of the Walsh–Hadamard matrix of size `H` (the next power of two ≥ cells)
-//!   on the cell basis, see [`hadamard_row`] for the row order and what happens past `H - 1`
+//!   on the cell basis; see [`hadamard_row`] for the row order and what happens past `H`
 //!   patterns.
 
 use super::layout::Layout;
@@ -29,8 +29,9 @@ pub enum PatternFamily {
     /// Bernoulli patterns, each followed by its complement: the pairs act as ±1 patterns, which
     /// a DMD cannot show directly.
     Complementary,
-    /// Walsh–Hadamard rows on the cell basis: up to `H - 1` mutually orthogonal patterns, so
-    /// a correlation over a full set inverts exactly instead of leaving Bernoulli's cross-talk.
+    /// Walsh–Hadamard rows on the cell basis, in sequency order: up to `H` mutually orthogonal
+    /// patterns, so a correlation over a full set inverts exactly instead of leaving
+    /// Bernoulli's cross-talk.
     Hadamard,
 }
 
@@ -96,8 +97,10 @@ impl PatternSet {
     /// The first `count` patterns of `family` for `seed`, as the engine would project them.
     pub fn generate(family: PatternFamily, seed: u64, count: usize, cells: usize) -> Self {
         let mut set = Self::new(cells);
+        // Capped: an absurd count should run out of memory as the set grows, not overflow the
+        // capacity up front.
         set.words
-            .reserve(count.saturating_mul(set.words_per_pattern));
+            .reserve(count.min(1 << 16).saturating_mul(set.words_per_pattern));
         let mut buf = vec![0u64; set.words_per_pattern];
         for m in 0..count {
             pattern_bits(family, seed, m as u64, cells, &mut buf);
@@ -239,8 +242,8 @@ fn complement(cells: usize, out: &mut [u64]) {
     clear_tail(cells, out);
 }
 
-/// Size of the Walsh–Hadamard matrix used for `cells` cells: the next power of two, and at least
-/// 2 so that even a single cell has a row besides the all-lit row 0.
+/// Size `H` of the Walsh–Hadamard matrix used for `cells` cells: the next power of two, and at
+/// least 2 so that even a single cell has a row besides the all-lit row 0.
 pub fn hadamard_size(cells: usize) -> u64 {
     (cells as u64)
         .max(2)
@@ -250,22 +253,29 @@ pub fn hadamard_size(cells: usize) -> u64 {
 
 /// The Hadamard row pattern `m` shows and whether it is shown complemented.
 ///
-/// Row 0 is all lit and carries no spatial information, so a sequence uses rows `1..H`, each
-/// once, in sequency order (Walsh order: row `s` of the sequence changes sign `s` times along
-/// the cell index). Sequency order puts the coarse rows first: a run stopped early or
-/// undersampled still holds complete low-sequency information (runs of neighbouring cells),
-/// instead of a random scatter of fine and coarse rows. The seed does not change the rows.
+/// One pass shows every row `0..H` once, in sequency order (Walsh order: pattern `s` of a pass
+/// changes sign `s` times along the cell index), so the all-lit row 0 comes first.
 ///
-/// Past `H - 1` patterns the sequence repeats with every row complemented (patterns `H - 1 ..
-/// 2(H - 1)`), which completes the split ±1 measurement a DMD uses for Hadamard imaging; after
-/// that, plain and complemented passes alternate, averaging noise. So any number of patterns is
-/// valid, and full passes are balanced.
+/// - Row 0 stays in: it carries no spatial detail, but it is the only row whose lit power
+///   differs from the others, i.e. the image's mean. Without it every column of rows `1..H` has
+///   mean `-1/(H - 1)` in ±1 form, the centred correlation loses the image's mean, and the flat
+///   field turns the missing offset into a bowl. On pentagram, Cartesian 16 x 16, SR 1, 100
+///   pulses per pattern, GI gave 16.5 dB with row 0 and 0.7 dB without.
+/// - Sequency order puts the coarse rows first, so an undersampled or stopped run holds the
+///   complete coarse information (runs of neighbouring cells), and the rows left out when
+///   `cells < H` are the finest. A seeded permutation of the rows measured worse on pentagram
+///   (retina 8 x 40, SR 0.5, 100 pulses, GI: 6.6 dB against 15.0 dB), so the seed does not
+///   change these patterns (it still seeds the simulated noise).
+///
+/// Past `H` patterns the sequence repeats with every row complemented (patterns `H..2H`, all
+/// dark first), which completes the split ±1 measurement a DMD uses for Hadamard imaging and
+/// is the only way cell 0 gets modulated: column 0 is lit in every row, so within a plain pass
+/// cell 0 cannot be told from the background. After that, plain and complemented passes
+/// alternate, averaging noise. So any number of patterns is valid and nothing is refused.
 pub fn hadamard_row(m: u64, cells: usize) -> (u64, bool) {
     let h = hadamard_size(cells);
-    let per_pass = h - 1;
-    let pass = m / per_pass;
-    let sequency = m % per_pass + 1;
-    (sequency_to_row(sequency, h.trailing_zeros()), pass % 2 == 1)
+    let pass = m / h;
+    (sequency_to_row(m % h, h.trailing_zeros()), pass % 2 == 1)
 }
 
 /// Natural (Sylvester) row index of the Walsh function of sequency `s` in a matrix of `2^k`
@@ -381,7 +391,13 @@ mod tests {
         let mut w = vec![0u64; cells.div_ceil(64)];
         pattern_bits(family, seed, m, cells, &mut w);
         (0..cells)
-            .map(|c| if w[c / 64] >> (c % 64) & 1 == 1 { 1 } else { -1 })
+            .map(|c| {
+                if w[c / 64] >> (c % 64) & 1 == 1 {
+                    1
+                } else {
+                    -1
+                }
+            })
             .collect()
     }
 
@@ -390,7 +406,10 @@ mod tests {
         for f in PatternFamily::ALL {
             let json = serde_json::to_string(&f).expect("serialises");
             assert_eq!(json, format!("\"{}\"", f.as_str()));
-            assert_eq!(serde_json::from_str::<PatternFamily>(&json).expect("parses"), f);
+            assert_eq!(
+                serde_json::from_str::<PatternFamily>(&json).expect("parses"),
+                f
+            );
             assert_eq!(f.as_str().parse::<PatternFamily>(), Ok(f));
         }
         assert_eq!(PatternFamily::default(), PatternFamily::Bernoulli);
@@ -412,16 +431,24 @@ mod tests {
     #[test]
     fn hadamard_rows_are_orthogonal_and_balanced_on_a_power_of_two() {
         for cells in [2usize, 8, 64, 128, 256] {
-            let h = hadamard_size(cells) as usize;
-            assert_eq!(h, cells);
-            let rows: Vec<Vec<i64>> = (0..h as u64 - 1)
+            let h = hadamard_size(cells);
+            assert_eq!(h as usize, cells);
+            let rows: Vec<Vec<i64>> = (0..h)
                 .map(|m| signs(PatternFamily::Hadamard, 0, m, cells))
                 .collect();
+            // The pass opens with the all-lit row 0, the image's mean.
+            assert!(rows[0].iter().all(|&v| v == 1), "cells {cells}: row 0");
             for (i, a) in rows.iter().enumerate() {
-                assert_eq!(a.iter().sum::<i64>(), 0, "cells {cells}: row {i} is not balanced");
+                if i > 0 {
+                    assert_eq!(
+                        a.iter().sum::<i64>(),
+                        0,
+                        "cells {cells}: pattern {i} unbalanced"
+                    );
+                }
                 for (j, b) in rows.iter().enumerate().skip(i + 1) {
                     let dot: i64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-                    assert_eq!(dot, 0, "cells {cells}: rows {i} and {j}");
+                    assert_eq!(dot, 0, "cells {cells}: patterns {i} and {j}");
                 }
             }
         }
@@ -431,16 +458,21 @@ mod tests {
     fn hadamard_entries_follow_the_popcount_rule_on_any_cell_count() {
         for cells in [1usize, 3, 63, 64, 65, 100, 130, 300] {
             let h = hadamard_size(cells);
+            assert!(h >= cells as u64 && h.is_power_of_two() && h / 2 < cells.max(2) as u64);
             let mut seen = std::collections::HashSet::new();
             let mut w = vec![0u64; cells.div_ceil(64)];
-            for m in 0..h - 1 {
+            for m in 0..h {
                 let (r, flipped) = hadamard_row(m, cells);
-                assert!(!flipped && (1..h).contains(&r), "cells {cells}: m {m} -> {r}");
+                assert!(!flipped && r < h, "cells {cells}: m {m} -> {r}");
                 assert!(seen.insert(r), "cells {cells}: row {r} twice in a pass");
                 pattern_bits(PatternFamily::Hadamard, 0, m, cells, &mut w);
                 for c in 0..cells {
                     let lit = w[c / 64] >> (c % 64) & 1 == 1;
-                    assert_eq!(lit, (r & c as u64).count_ones() % 2 == 0, "row {r} cell {c}");
+                    assert_eq!(
+                        lit,
+                        (r & c as u64).count_ones().is_multiple_of(2),
+                        "row {r} cell {c}"
+                    );
                 }
                 if cells % 64 != 0 {
                     assert_eq!(w[cells / 64] >> (cells % 64), 0, "tail bits stay clear");
@@ -451,35 +483,42 @@ mod tests {
 
     #[test]
     fn hadamard_rows_come_in_sequency_order() {
-        // Row s of the sequence changes sign s times along the cell index.
+        // Pattern s of a pass changes sign s times along the cell index.
         let cells = 128;
-        for m in 0..cells as u64 - 1 {
+        for m in 0..cells as u64 {
             let v = signs(PatternFamily::Hadamard, 0, m, cells);
             let changes = v.windows(2).filter(|p| p[0] != p[1]).count() as u64;
-            assert_eq!(changes, m + 1, "pattern {m}");
+            assert_eq!(changes, m, "pattern {m}");
         }
     }
 
     #[test]
     fn hadamard_past_one_pass_complements_then_repeats() {
         let cells = 100;
-        let per_pass = hadamard_size(cells) - 1;
-        for m in [0, 1, 17, per_pass - 1] {
+        let h = hadamard_size(cells);
+        for m in [0, 1, 17, h - 1] {
             let plain = signs(PatternFamily::Hadamard, 3, m, cells);
-            let flipped = signs(PatternFamily::Hadamard, 3, m + per_pass, cells);
-            let again = signs(PatternFamily::Hadamard, 3, m + 2 * per_pass, cells);
+            let flipped = signs(PatternFamily::Hadamard, 3, m + h, cells);
+            let again = signs(PatternFamily::Hadamard, 3, m + 2 * h, cells);
             assert!(plain.iter().zip(&flipped).all(|(a, b)| a == &-b), "m {m}");
             assert_eq!(plain, again, "m {m}");
+            assert_eq!(
+                plain,
+                signs(PatternFamily::Hadamard, 4, m, cells),
+                "seed-free"
+            );
         }
         // Huge indices are valid, never a panic.
         let mut w = vec![0u64; 2];
-        pattern_bits(PatternFamily::Hadamard, 0, u64::MAX, cells, &mut w);
-        pattern_bits(PatternFamily::Complementary, 0, u64::MAX, cells, &mut w);
+        for family in PatternFamily::ALL {
+            pattern_bits(family, 0, u64::MAX, cells, &mut w);
+        }
+        pattern_bits(PatternFamily::Hadamard, 0, 5, 0, &mut []);
     }
 
     #[test]
     fn complementary_pairs_are_exact_complements_of_bernoulli_draws() {
-        let cells = 130;
+        let cells: usize = 130;
         let words = cells.div_ceil(64);
         let (mut a, mut b, mut draw) = (vec![0u64; words], vec![0u64; words], vec![0u64; words]);
         for j in 0..20u64 {
@@ -488,7 +527,11 @@ mod tests {
             bernoulli_pattern(5, j, cells, &mut draw);
             assert_eq!(a, draw, "pattern {} is draw {j}", 2 * j);
             for (w, (x, y)) in a.iter().zip(&b).enumerate() {
-                let valid = if w + 1 == words { (1u64 << (cells % 64)) - 1 } else { !0 };
+                let valid = if w + 1 == words {
+                    (1u64 << (cells % 64)) - 1
+                } else {
+                    !0
+                };
                 assert_eq!(x ^ y, valid, "pair {j} word {w}");
             }
         }

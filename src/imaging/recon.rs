@@ -555,6 +555,33 @@ mod tests {
     }
 
     #[test]
+    fn the_iterative_methods_survive_a_huge_pedestal_too() {
+        let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
+        let rho: Vec<f64> = (0..64)
+            .map(|c| if (c % 8) < 4 { 1.0 } else { 0.0 })
+            .collect();
+        let (p, h) = synthetic(&layout, &rho, 4000, 1e9, 4000.0);
+        let w = detect_slices(&h, bins(100), 1e-10, 4)[0].clone();
+        let scene = Scene::builtin("pentagram").expect("scene");
+        for method in [Method::Cgls, Method::Tv] {
+            let settings = ReconSettings {
+                layout: &layout,
+                scene: &scene,
+                bins: bins(100),
+                pulses_per_pattern: 1,
+                saturation_counts: None,
+                method,
+                max_slices: 4,
+            };
+            let r = reconstruct_slice(&settings, &p, &h, 4000, w.clone(), &[1.0; 64], 1.0, None);
+            assert!(r.empty_reason.is_none());
+            assert!(r.cells.iter().all(|v| v.is_finite()));
+            let m = super::super::metrics::image_metrics(&r.cells, &rho);
+            assert!(m.snr_db.expect("truth") > 10.0, "{method:?}: {m:?}");
+        }
+    }
+
+    #[test]
     fn identical_patterns_and_constant_buckets_give_flagged_empty_slices() {
         let layout = LayoutSpec::cartesian(4, 4, 25.0).build().expect("layout");
         let scene = Scene::builtin("pentagram").expect("scene");
@@ -580,13 +607,20 @@ mod tests {
             counts,
             saturated: Vec::new(),
         };
-        let r = reconstruct(&settings, &p, &h);
-        assert_eq!(r.len(), 1);
-        assert!(r[0]
-            .empty_reason
-            .as_deref()
-            .is_some_and(|s| s.contains("patterns do not vary")));
-        assert!(r[0].cells.iter().all(|v| *v == 0.0));
+        for method in Method::ALL {
+            let settings = ReconSettings {
+                method,
+                ..settings.clone()
+            };
+            let r = reconstruct(&settings, &p, &h);
+            assert_eq!(r.len(), 1);
+            assert!(r[0]
+                .empty_reason
+                .as_deref()
+                .is_some_and(|s| s.contains("patterns do not vary")));
+            assert!(r[0].cells.iter().all(|v| *v == 0.0));
+            assert!(r[0].solver.is_none());
+        }
         let h = HistogramSet {
             bins: 100,
             counts: (0..1000)
@@ -594,11 +628,17 @@ mod tests {
                 .collect(),
             saturated: Vec::new(),
         };
-        let r = reconstruct(&settings, &PatternSet::bernoulli(1, 10, 16), &h);
-        assert!(r[0]
-            .empty_reason
-            .as_deref()
-            .is_some_and(|s| s.contains("does not vary")));
+        for method in Method::ALL {
+            let settings = ReconSettings {
+                method,
+                ..settings.clone()
+            };
+            let r = reconstruct(&settings, &PatternSet::bernoulli(1, 10, 16), &h);
+            assert!(r[0]
+                .empty_reason
+                .as_deref()
+                .is_some_and(|s| s.contains("does not vary")));
+        }
     }
 
     #[test]
