@@ -622,18 +622,11 @@ impl Accumulator {
             .map(|ci| (ci, j - self.chunks[ci].first))
     }
 
-    /// The sum of weight vector `j` at position `p`.
-    #[inline]
-    fn sum_at(&self, lane: Option<(usize, usize)>, p: usize) -> f64 {
-        lane.and_then(|(ci, l)| self.chunks.get(ci).map(|ch| ch.get(p, l)))
-            .unwrap_or(0.0)
-    }
-
     /// Results in cell order for the first `cells` cells.
     fn read_out(&self, cells: usize) -> LitSums {
         let mut lit = vec![0u32; cells];
-        for (p, l) in lit.iter_mut().enumerate() {
-            *l = self.lit_at(position(p));
+        for (c, l) in lit.iter_mut().enumerate() {
+            *l = self.lit_at(position(c));
         }
         let vectors = self.chunks.iter().map(|ch| ch.first + ch.count).max();
         let mut sums = vec![vec![0f64; cells]; vectors.unwrap_or(0)];
@@ -707,8 +700,8 @@ pub struct SliceStatistics {
 /// first pattern), the shift is moved to the mean and the sums are corrected once. Patterns are
 /// buffered and folded 32 at a time through the grouped table kernel of [`lit_sums`].
 ///
-/// For DGI, push the centred-ready pattern powers as extra "slices": their numerators are the
-/// `sum_m A_mc (s_m - mean s)` DGI needs.
+/// For DGI, push each pattern's power (under the slice's flat field, see [`pattern_sums`]) as one
+/// more bucket value: its numerator is the `sum_m A_mc (s_m - mean s)` DGI needs.
 #[derive(Debug, Clone)]
 pub struct StreamingCorrelator {
     cells: usize,
@@ -923,51 +916,59 @@ impl StreamingCorrelator {
 
     /// The centred statistics over every pattern pushed so far.
     pub fn snapshot(&self) -> CorrelationSnapshot {
-        let mut acc = self.acc.clone();
-        if self.pending > 0 {
+        // Buffered patterns are folded into a copy; with none buffered the state is read as is.
+        let folded;
+        let acc = if self.pending > 0 {
+            let mut copy = self.acc.clone();
             fold_pending(
-                &mut acc,
+                &mut copy,
                 &self.pending_bits,
                 &self.pending_weights,
                 self.words,
                 &mut vec![Tile::default(); self.words.div_ceil(2)],
             );
+            folded = copy;
+            &folded
+        } else {
+            &self.acc
+        };
+        let cells = self.cells;
+        let mut lit = vec![0u32; cells];
+        for (c, l) in lit.iter_mut().enumerate() {
+            *l = acc.lit_at(position(c));
         }
-        let lit_pos: Vec<u32> = (0..self.words * 64).map(|p| acc.lit_at(p)).collect();
-        let lit: Vec<u32> = (0..self.cells)
-            .map(|c| lit_pos.get(position(c)).copied().unwrap_or(0))
-            .collect();
-        let slices = (0..self.slices)
-            .map(|j| {
-                let st = self.stats.get(j).copied().unwrap_or_default();
-                let excluded = self.excluded.get(j).map_or(&[][..], |e| &e[..]);
-                let lane = acc.lane_of(j);
-                let mut slice_lit = Vec::with_capacity(self.cells);
-                let mut numerator = Vec::with_capacity(self.cells);
-                for c in 0..self.cells {
-                    let p = position(c);
-                    let n = lit_pos
-                        .get(p)
-                        .copied()
-                        .unwrap_or(0)
-                        .saturating_sub(excluded.get(p).copied().unwrap_or(0));
-                    slice_lit.push(n);
-                    let s = acc.sum_at(lane, p);
-                    numerator.push(if st.n == 0 {
-                        0.0
-                    } else {
-                        s - f64::from(n) * st.mean
-                    });
-                }
-                SliceStatistics {
-                    patterns: st.n as usize,
-                    lit: slice_lit,
-                    numerator,
-                    bucket_mean: if st.n == 0 { 0.0 } else { st.shift + st.mean },
-                    bucket_m2: st.m2,
-                }
+        let mut slices: Vec<SliceStatistics> = self
+            .stats
+            .iter()
+            .zip(&self.excluded)
+            .map(|(st, excluded)| SliceStatistics {
+                patterns: st.n as usize,
+                lit: if excluded.is_empty() {
+                    lit.clone()
+                } else {
+                    lit.iter()
+                        .enumerate()
+                        .map(|(c, &l)| {
+                            l.saturating_sub(excluded.get(position(c)).copied().unwrap_or(0))
+                        })
+                        .collect()
+                },
+                numerator: vec![0.0; cells],
+                bucket_mean: if st.n == 0 { 0.0 } else { st.shift + st.mean },
+                bucket_m2: st.m2,
             })
             .collect();
+        for ch in &acc.chunks {
+            let stats = self.stats.iter().skip(ch.first).take(ch.count);
+            for (lane, (slice, st)) in slices.iter_mut().skip(ch.first).zip(stats).enumerate() {
+                if st.n == 0 {
+                    continue;
+                }
+                for (c, (out, &n)) in slice.numerator.iter_mut().zip(&slice.lit).enumerate() {
+                    *out = ch.get(position(c), lane) - f64::from(n) * st.mean;
+                }
+            }
+        }
         CorrelationSnapshot {
             patterns: self.patterns,
             lit,
