@@ -1,25 +1,38 @@
-//! `r3dcgi bench throughput`: how fast each stage runs, single-threaded.
+//! `r3dcgi bench throughput`: how fast each stage runs, single-threaded, and with rayon's threads
+//! where they help.
 //!
 //! - `frame`: one full-frame reconstruction of the paper scene (four slices) from data already
 //!   acquired: bucket extraction over the four slice windows, the correlation of every slice and
-//!   its normalisation. Slice detection and the flat field are timed apart (`frame_setup`): they
-//!   depend on the layout and the depths, not on the patterns, and a running acquisition
-//!   computes them once.
-//! - `streaming`: folding one pattern's histogram into the running reconstruction.
+//!   its normalisation. Slice detection and the flat field are timed apart (`setup_seconds`):
+//!   they depend on the summed histogram, the layout and the depths, not on the correlation, and
+//!   a running acquisition computes them once.
+//! - `streaming`: folding one pattern's histogram into the running reconstruction (bucket
+//!   extraction for four slices plus [`StreamingCorrelator::push`]).
 //! - `simulator`: simulated acquisition through the device traits, patterns per second.
-//! - `solver`: `cgls` and `tv` on one slice.
+//! - `solver`: `cgls` and `tv` on one slice, with their `snr_db`, beside `gi` and the
+//!   minimum-norm least-squares solution (the pseudo-inverse's answer, by CGLS to convergence).
 //! - `upload`: the real D4100 driver against the byte-level emulator.
+//!
+//! Single-thread figures run inside a one-thread rayon pool; the `threads` figures in rayon's
+//! global pool (one thread per core).
 
 use crate::acquire::acquire;
 use crate::error::{Error, Result};
+use crate::imaging::kernels::StreamingCorrelator;
 use crate::imaging::layout::LayoutSpec;
+use crate::imaging::metrics::image_metrics;
 use crate::imaging::patterns::PatternFamily;
-use crate::imaging::recon::{HistogramSet, Method};
-use crate::run::{self, Backend, PreparedRun, SimulateRequest};
+use crate::imaging::recon::{
+    plan_frame, reconstruct_planned, slice_buckets, HistogramSet, Method, ReconSettings,
+};
+use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
+use crate::imaging::truth::{matching_distance, truth_cells};
+use crate::run::{self, Backend, PreparedRun, SimulateRequest, MAX_SLICES};
 use r3dcgi_drivers::{BinSettings, Dmd, DmdFrame};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Instant;
@@ -191,4 +204,389 @@ pub fn median_time(repeats: usize, mut f: impl FnMut()) -> f64 {
         .collect();
     t.sort_by(f64::total_cmp);
     t[t.len() / 2]
+}
+
+/// The paper's Table 4: single-frame reconstruction times, s.
+pub const PAPER_RETINA_8X40_S: f64 = 0.0670;
+/// The paper's Table 4, T-3DCGI 64 x 64.
+pub const PAPER_CARTESIAN_64X64_S: f64 = 0.3837;
+
+/// What to measure and how often.
+#[derive(Debug, Clone)]
+pub struct ThroughputOptions {
+    /// Timed repeats per figure (the median is reported).
+    pub repeats: usize,
+    /// Sampling ratio of the frame, streaming and solver cases (the paper's Table 4: 0.5).
+    pub sampling_ratio: f64,
+    /// Sampling ratio of the simulator run (long enough to time).
+    pub simulator_sampling_ratio: f64,
+    /// Frames of the upload figure.
+    pub upload_frames: usize,
+    /// Pattern seed.
+    pub seed: u64,
+}
+
+impl Default for ThroughputOptions {
+    fn default() -> Self {
+        Self {
+            repeats: 21,
+            sampling_ratio: 0.5,
+            simulator_sampling_ratio: 20.0,
+            upload_frames: 300,
+            seed: 1,
+        }
+    }
+}
+
+/// One full-frame reconstruction.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameFigure {
+    /// Median wall time of the reconstruction of every slice (GI), s.
+    pub seconds: f64,
+    /// Median wall time of slice detection and the flat fields, s.
+    pub setup_seconds: f64,
+    /// Patterns of the frame.
+    pub patterns: usize,
+    /// Cells of the layout.
+    pub cells: usize,
+    /// Slices found and reconstructed.
+    pub slices: usize,
+    /// The paper's figure for this case, s, where it gives one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paper_seconds: Option<f64>,
+    /// The paper's time over ours.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub speedup_over_paper: Option<f64>,
+}
+
+/// Streaming: one pattern folded in.
+#[derive(Debug, Clone, Serialize)]
+pub struct StreamingFigure {
+    /// Median over repeats of (time to fold every pattern) / patterns, s.
+    pub seconds_per_pattern: f64,
+    /// Time to turn the running sums into the four slices' cell estimates once, s.
+    pub snapshot_seconds: f64,
+    /// Patterns folded per repeat.
+    pub patterns: usize,
+    /// Slices per pattern.
+    pub slices: usize,
+    /// The largest relative difference between the streamed and the batch GI estimates.
+    pub max_relative_difference: f64,
+}
+
+/// One solver on one slice.
+#[derive(Debug, Clone, Serialize)]
+pub struct SolverFigure {
+    /// Median wall time, s.
+    pub seconds: f64,
+    /// Image error against the truth, dB (null when the slice has no truth).
+    pub snr_db: Option<f64>,
+}
+
+/// Everything `r3dcgi bench throughput` measures.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThroughputReport {
+    /// The machine and build.
+    pub machine: String,
+    /// Threads of rayon's global pool (the `threads` figures).
+    pub thread_count: usize,
+    /// Full frames, single thread.
+    pub frame: BTreeMap<String, FrameFigure>,
+    /// Streaming, single thread.
+    pub streaming: BTreeMap<String, StreamingFigure>,
+    /// Solvers, single thread: `cgls_64x64`, `tv_64x64`, and for comparison `gi_64x64` and
+    /// `pinv_64x64`.
+    pub solver: BTreeMap<String, SolverFigure>,
+    /// The simulator.
+    pub simulator: SimulatorFigure,
+    /// D4100 upload.
+    pub upload: UploadFigure,
+    /// The figures that rayon's threads change, under the same keys.
+    pub threads: ThreadFigures,
+}
+
+/// Multi-thread figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct ThreadFigures {
+    /// Full frames with the correlation split over rayon's pool.
+    pub frame: BTreeMap<String, FrameFigure>,
+}
+
+fn single_thread_pool() -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| Error::invalid("bench", format!("cannot build a one-thread pool: {e}")))
+}
+
+fn settings_for(prepared: &PreparedRun, method: Method) -> ReconSettings<'_> {
+    ReconSettings {
+        layout: &prepared.layout,
+        scene: &prepared.scene,
+        bins: prepared.plan.bins,
+        pulses_per_pattern: prepared.spec.pulses_per_pattern,
+        saturation_counts: Some(prepared.scene.detector.saturation_counts_per_bin),
+        method,
+        max_slices: MAX_SLICES,
+    }
+}
+
+/// The paper's Table 4 cases over its 25 mm field (§3.3), on the paper scene's four depths.
+pub fn frame_cases() -> Vec<(String, LayoutSpec, Option<f64>)> {
+    vec![
+        (
+            "retina_8x40".into(),
+            LayoutSpec::retina(8, 40, 25.0),
+            Some(PAPER_RETINA_8X40_S),
+        ),
+        ("retina_12x60".into(), LayoutSpec::retina(12, 60, 25.0), None),
+        ("retina_16x80".into(), LayoutSpec::retina(16, 80, 25.0), None),
+        (
+            "cartesian_64x64".into(),
+            LayoutSpec::cartesian(64, 64, 25.0),
+            Some(PAPER_CARTESIAN_64X64_S),
+        ),
+    ]
+}
+
+fn frame_figure(
+    data: &Acquired,
+    repeats: usize,
+    paper: Option<f64>,
+    pool: Option<&rayon::ThreadPool>,
+) -> FrameFigure {
+    let settings = settings_for(&data.prepared, Method::Gi);
+    let run = || {
+        let setup_seconds = median_time(repeats, || {
+            std::hint::black_box(plan_frame(&settings, &data.histograms));
+        });
+        let plan = plan_frame(&settings, &data.histograms);
+        let seconds = median_time(repeats, || {
+            std::hint::black_box(reconstruct_planned(
+                &settings,
+                &plan,
+                &data.patterns,
+                &data.histograms,
+            ));
+        });
+        (setup_seconds, seconds, plan.slices.len())
+    };
+    let (setup_seconds, seconds, slices) = match pool {
+        Some(p) => p.install(run),
+        None => run(),
+    };
+    FrameFigure {
+        seconds,
+        setup_seconds,
+        patterns: data.patterns.len(),
+        cells: data.patterns.cells(),
+        slices,
+        paper_seconds: paper,
+        speedup_over_paper: paper.map(|p| p / seconds.max(1e-12)),
+    }
+}
+
+fn streaming_figure(data: &Acquired, repeats: usize) -> Result<StreamingFigure> {
+    let settings = settings_for(&data.prepared, Method::Gi);
+    let plan = plan_frame(&settings, &data.histograms);
+    let windows: Vec<(usize, usize)> = plan
+        .slices
+        .iter()
+        .map(|s| (s.window.first_bin, s.window.end_bin))
+        .collect();
+    let (patterns, histograms) = (&data.patterns, &data.histograms);
+    let m = patterns.len().min(histograms.len());
+    let fold_all = || -> Result<StreamingCorrelator> {
+        let mut correlator = StreamingCorrelator::new(patterns.cells(), windows.len());
+        let mut buckets = vec![0f64; windows.len()];
+        for i in 0..m {
+            let row = histograms.row(i);
+            for (b, &(first, end)) in buckets.iter_mut().zip(&windows) {
+                *b = row
+                    .get(first..end)
+                    .map_or(0, |w| w.iter().map(|&c| u64::from(c)).sum::<u64>())
+                    as f64;
+            }
+            correlator
+                .push(patterns.pattern(i), &buckets)
+                .map_err(|e| Error::invalid("bench", format!("streaming: {e}")))?;
+        }
+        Ok(correlator)
+    };
+    let mut failure = None;
+    let seconds = median_time(repeats, || {
+        if let Err(e) = fold_all() {
+            failure = Some(e);
+        }
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let correlator = fold_all()?;
+    let snapshot_seconds = median_time(repeats, || {
+        std::hint::black_box(correlator.snapshot());
+    });
+    // The streamed correlation must be the batch one: compare the centred numerators.
+    let snapshot = correlator.snapshot();
+    let batch = reconstruct_planned(&settings, &plan, patterns, histograms);
+    let mut max_relative_difference: f64 = 0.0;
+    for ((slice, stats), result) in plan.slices.iter().zip(&snapshot.slices).zip(&batch) {
+        if result.empty_reason.is_some() {
+            continue;
+        }
+        let mf = stats.patterns as f64;
+        let scale = result.cells.iter().fold(0f64, |a, v| a.max(v.abs()));
+        for c in 0..patterns.cells() {
+            let x = f64::from(stats.lit[c]) / mf;
+            let var_c = x * (1.0 - x);
+            if var_c > 0.0 && slice.flat[c] > 0.0 {
+                let streamed = stats.numerator[c] / mf / (var_c * slice.flat[c] * slice.scale);
+                let d = (streamed - result.cells[c]).abs() / scale.max(f64::MIN_POSITIVE);
+                max_relative_difference = max_relative_difference.max(d);
+            }
+        }
+    }
+    Ok(StreamingFigure {
+        seconds_per_pattern: seconds / m.max(1) as f64,
+        snapshot_seconds,
+        patterns: m,
+        slices: windows.len(),
+        max_relative_difference,
+    })
+}
+
+/// `solver`: cgls, tv, gi and the minimum-norm least-squares solution on one slice of the
+/// pentagram scene, cartesian 64 x 64 over the 25 mm field.
+async fn solver_figures(
+    options: &ThroughputOptions,
+    pool: &rayon::ThreadPool,
+) -> Result<BTreeMap<String, SolverFigure>> {
+    let scene = Scene::builtin("pentagram")?;
+    let data = acquire_in_memory(
+        &scene,
+        "pentagram",
+        LayoutSpec::cartesian(64, 64, 25.0),
+        options.sampling_ratio,
+        options.seed,
+        PatternFamily::Bernoulli,
+        Method::Gi,
+    )
+    .await?;
+    let prepared = &data.prepared;
+    let mut plan = plan_frame(&settings_for(prepared, Method::Gi), &data.histograms);
+    // The slice of the target; the pentagram scene has one.
+    plan.slices.retain(|s| matching_distance(&prepared.scene, s.window.depth_m).is_some());
+    plan.slices.truncate(1);
+    let Some(slice) = plan.slices.first().cloned() else {
+        return Err(Error::invalid(
+            "bench",
+            "solver: the pentagram's slice was not found in the simulated data",
+        ));
+    };
+    let distance = matching_distance(&prepared.scene, slice.window.depth_m);
+    let truth = truth_cells(&prepared.layout, &prepared.scene, distance);
+    let mut out = BTreeMap::new();
+    pool.install(|| {
+        for method in [Method::Gi, Method::Cgls, Method::Tv] {
+            let settings = settings_for(prepared, method);
+            let seconds = median_time(options.repeats.min(11), || {
+                std::hint::black_box(reconstruct_planned(
+                    &settings,
+                    &plan,
+                    &data.patterns,
+                    &data.histograms,
+                ));
+            });
+            let result = reconstruct_planned(&settings, &plan, &data.patterns, &data.histograms);
+            let snr_db = result
+                .first()
+                .and_then(|r| image_metrics(&r.cells, &truth).snr_db);
+            out.insert(
+                format!("{}_64x64", method.as_str()),
+                SolverFigure { seconds, snr_db },
+            );
+        }
+        // The pseudo-inverse's answer: CGLS from zero without early stopping converges to the
+        // minimum-norm least-squares solution (in the solver's column scaling).
+        let settings = settings_for(prepared, Method::Cgls);
+        let (used, bucket) = slice_buckets(
+            &settings,
+            &data.histograms,
+            data.patterns.len(),
+            &slice.window,
+        );
+        let converged = CglsOptions {
+            max_iterations: 2000,
+            discrepancy: None,
+            tolerance: 1e-12,
+            ..CglsOptions::default()
+        };
+        let mut cells = Vec::new();
+        let seconds = median_time(3, || {
+            let problem = CellProblem::new(&data.patterns, &used, &bucket, &slice.flat, slice.scale);
+            cells = cgls(&problem, &converged).cells;
+        });
+        out.insert(
+            "pinv_64x64".into(),
+            SolverFigure {
+                seconds,
+                snr_db: image_metrics(&cells, &truth).snr_db,
+            },
+        );
+    });
+    Ok(out)
+}
+
+/// Runs every figure. `progress(stage)` names each stage as it starts.
+pub async fn throughput(
+    options: &ThroughputOptions,
+    mut progress: impl FnMut(&str) + Send,
+) -> Result<ThroughputReport> {
+    if options.repeats == 0 {
+        return Err(Error::invalid("repeats", "must be at least 1"));
+    }
+    let pool = single_thread_pool()?;
+    let scene = Scene::builtin("paper")?;
+    let mut frame = BTreeMap::new();
+    let mut threaded = BTreeMap::new();
+    let mut streaming = BTreeMap::new();
+    for (name, spec, paper) in frame_cases() {
+        progress(&format!("frame {name}"));
+        let data = acquire_in_memory(
+            &scene,
+            "paper",
+            spec,
+            options.sampling_ratio,
+            options.seed,
+            PatternFamily::Bernoulli,
+            Method::Gi,
+        )
+        .await?;
+        frame.insert(
+            name.clone(),
+            frame_figure(&data, options.repeats, paper, Some(&pool)),
+        );
+        threaded.insert(name.clone(), frame_figure(&data, options.repeats, paper, None));
+        if name == "retina_8x40" || name == "cartesian_64x64" {
+            progress(&format!("streaming {name}"));
+            let figure = pool.install(|| streaming_figure(&data, options.repeats))?;
+            streaming.insert(name, figure);
+        }
+    }
+    progress("solver");
+    let solver = solver_figures(options, &pool).await?;
+    progress("simulator");
+    let simulator = simulator(options.simulator_sampling_ratio).await?;
+    progress("upload");
+    let upload = upload(options.upload_frames).await?;
+    Ok(ThroughputReport {
+        machine: super::speed_error::machine_description(),
+        thread_count: rayon::current_num_threads(),
+        frame,
+        streaming,
+        solver,
+        simulator,
+        upload,
+        threads: ThreadFigures { frame: threaded },
+    })
 }

@@ -161,6 +161,65 @@ pub fn lit_sums(
     Ok(acc.read_out(patterns.cells()))
 }
 
+/// Patterns per independent piece of [`lit_sums_parallel`]: a multiple of the 32-pattern set, and
+/// large enough that a piece outweighs its read-out and merge (about 5 % of a 64 x 64 piece).
+pub const PARALLEL_CHUNK: usize = 1024;
+
+/// [`lit_sums`] split into pieces of [`PARALLEL_CHUNK`] patterns that rayon may run on different
+/// threads. The split depends only on the number of patterns, never on the thread count, so the
+/// result is the same bit for bit with one thread or many; on one thread it costs one extra
+/// read-out and merge per piece.
+pub fn lit_sums_parallel(
+    patterns: &PatternSet,
+    used: &[usize],
+    weights: &[&[f64]],
+) -> Result<LitSums, KernelError> {
+    validate(patterns, used, weights)?;
+    if used.len() <= PARALLEL_CHUNK {
+        return lit_sums(patterns, used, weights);
+    }
+    let mid = (used.len() / PARALLEL_CHUNK / 2).max(1) * PARALLEL_CHUNK;
+    let low: Vec<&[f64]> = weights.iter().map(|w| &w[..mid]).collect();
+    let high: Vec<&[f64]> = weights.iter().map(|w| &w[mid..]).collect();
+    let (a, b) = rayon::join(
+        || lit_sums_parallel(patterns, &used[..mid], &low),
+        || lit_sums_parallel(patterns, &used[mid..], &high),
+    );
+    let (mut a, b) = (a?, b?);
+    for (x, y) in a.lit.iter_mut().zip(&b.lit) {
+        *x += y;
+    }
+    for (sa, sb) in a.sums.iter_mut().zip(&b.sums) {
+        for (x, y) in sa.iter_mut().zip(sb) {
+            *x += y;
+        }
+    }
+    Ok(a)
+}
+
+/// [`pattern_sums`] with the patterns split into pieces for rayon; every output belongs to one
+/// pattern, so the result does not depend on the split at all.
+pub fn pattern_sums_parallel(
+    patterns: &PatternSet,
+    used: &[usize],
+    values: &[&[f64]],
+) -> Result<Vec<Vec<f64>>, KernelError> {
+    validate(patterns, used, &[])?;
+    if used.len() <= PARALLEL_CHUNK {
+        return pattern_sums(patterns, used, values);
+    }
+    let mid = (used.len() / PARALLEL_CHUNK / 2).max(1) * PARALLEL_CHUNK;
+    let (a, b) = rayon::join(
+        || pattern_sums_parallel(patterns, &used[..mid], values),
+        || pattern_sums_parallel(patterns, &used[mid..], values),
+    );
+    let (mut a, b) = (a?, b?);
+    for (x, y) in a.iter_mut().zip(b) {
+        x.extend(y);
+    }
+    Ok(a)
+}
+
 /// The plain loop over lit bits, kept as the definition [`lit_sums`] is tested and benchmarked
 /// against.
 pub fn lit_sums_reference(

@@ -10,7 +10,8 @@
 use super::layout::Layout;
 use super::patterns::PatternSet;
 use super::solvers::{cgls, tv, CellGrid, CellProblem, CglsOptions, SolveDiagnostics, TvOptions};
-use r3dcgi_drivers::BinSettings;
+use super::kernels::{lit_sums_parallel, pattern_sums_parallel};
+use r3dcgi_drivers::{BinSettings, DMD_COLS, DMD_ROWS};
 use r3dcgi_sim::physics::{
     beam_radius_mm, detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
 };
@@ -121,12 +122,14 @@ pub fn detect_slices(
     if m == 0 || nb == 0 {
         return Vec::new();
     }
-    let mut total = vec![0f64; nb];
+    // Exact integer sums (they vectorise); f64 only once the pattern sum is formed.
+    let mut counts = vec![0u64; nb];
     for i in 0..m {
-        for (t, &c) in total.iter_mut().zip(histograms.row(i)) {
-            *t += f64::from(c);
+        for (t, &c) in counts.iter_mut().zip(histograms.row(i)) {
+            *t += u64::from(c);
         }
     }
+    let total: Vec<f64> = counts.iter().map(|&c| c as f64).collect();
     let mut sorted = total.clone();
     sorted.sort_by(f64::total_cmp);
     let median = sorted[nb / 2];
@@ -222,26 +225,46 @@ pub fn detect_slices(
 /// Detected photons per pulse per unit reflectivity of each cell when fully lit, at `depth_m`:
 /// the flat field (beam profile, cell area, return and efficiency) that turns a correlation into
 /// a reflectivity estimate.
+///
+/// The beam is a centred Gaussian, so a mirror's weight `exp(k (x^2 + y^2))` is the product of a
+/// column factor and a row factor: 1024 + 768 exponentials per depth instead of one per mirror.
+/// A cell is stored as row runs, and the rows of most cells repeat the same column span, so the
+/// span's sum is reused while it repeats: the cost is about one multiply-add per run.
 pub fn flat_field(layout: &Layout, scene: &Scene, depth_m: f64) -> Vec<f64> {
     let proj = layout.projection();
     let area = proj.mirror_area_mm2();
-    // Everything but the beam's Gaussian is the same for every mirror at this depth; hoisting it
-    // leaves one exponential per mirror.
     let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, depth_m);
     let on_axis = detected_per_mm2(scene, 0.0, depth_m) * area;
     let k = -2.0 / (w * w);
+    let col_factor: Vec<f64> = (0..DMD_COLS)
+        .map(|c| {
+            let (x, _) = proj.mirror_center_mm(0, c);
+            (k * x * x).exp()
+        })
+        .collect();
+    let row_factor: Vec<f64> = (0..DMD_ROWS)
+        .map(|r| {
+            let (_, y) = proj.mirror_center_mm(r, 0);
+            (k * y * y).exp()
+        })
+        .collect();
     layout
         .cells()
         .iter()
         .map(|cell| {
-            let sum: f64 = cell
-                .mirrors
-                .mirrors()
-                .map(|(r, c)| {
-                    let (x, y) = proj.mirror_center_mm(r, c);
-                    (k * (x * x + y * y)).exp()
-                })
-                .sum();
+            let mut sum = 0.0;
+            let mut span = None;
+            let mut span_sum = 0.0;
+            for run in cell.mirrors.runs() {
+                let here = (run.col_start as usize, run.len as usize);
+                if span != Some(here) {
+                    span = Some(here);
+                    span_sum = col_factor
+                        .get(here.0..here.0 + here.1)
+                        .map_or(0.0, |f| f.iter().sum());
+                }
+                sum += row_factor.get(run.row as usize).copied().unwrap_or(0.0) * span_sum;
+            }
             sum * on_axis
         })
         .collect()
@@ -287,183 +310,354 @@ pub struct ReconSettings<'a> {
     pub max_slices: usize,
 }
 
+/// What a frame's reconstruction needs that depends on the summed histogram, the layout and the
+/// instrument but not on how the patterns correlate with the buckets: the slice windows, each
+/// slice's flat field and its photon scale. An acquisition that knows its depths computes this
+/// once and reuses it for every refresh.
+#[derive(Debug, Clone)]
+pub struct FramePlan {
+    /// The slices, nearest first.
+    pub slices: Vec<PlannedSlice>,
+}
+
+/// One slice of a [`FramePlan`].
+#[derive(Debug, Clone)]
+pub struct PlannedSlice {
+    /// Where the slice is.
+    pub window: SliceWindow,
+    /// Detected photons per pulse per unit reflectivity of each cell at the slice's depth.
+    pub flat: Vec<f64>,
+    /// Pulses per pattern times the fraction of the return pulse inside the window: what turns
+    /// photons per pulse into expected counts in the window.
+    pub scale: f64,
+}
+
+/// Finds the slices of `histograms` and computes their flat fields and scales.
+pub fn plan_frame(settings: &ReconSettings<'_>, histograms: &HistogramSet) -> FramePlan {
+    let sigma = return_sigma_s(settings.scene);
+    let windows = detect_slices(histograms, settings.bins, sigma, settings.max_slices);
+    let slices = windows
+        .into_iter()
+        .map(|window| {
+            let flat = flat_field(settings.layout, settings.scene, window.depth_m);
+            let a = settings.bins.offset_s + window.first_bin as f64 * settings.bins.bin_width_s;
+            let b = settings.bins.offset_s + window.end_bin as f64 * settings.bins.bin_width_s;
+            let fraction = gaussian_fraction(window.centroid_s, sigma, a, b).max(1e-12);
+            PlannedSlice {
+                window,
+                flat,
+                scale: f64::from(settings.pulses_per_pattern) * fraction,
+            }
+        })
+        .collect();
+    FramePlan { slices }
+}
+
 /// Reconstructs every slice found in `histograms`.
 pub fn reconstruct(
     settings: &ReconSettings<'_>,
     patterns: &PatternSet,
     histograms: &HistogramSet,
 ) -> Vec<SliceResult> {
-    let m = patterns.len().min(histograms.len());
-    let sigma = return_sigma_s(settings.scene);
-    let windows = detect_slices(histograms, settings.bins, sigma, settings.max_slices);
-    // The grid map depends on the layout only: one for all slices.
-    let grid = (settings.method == Method::Tv && !windows.is_empty())
-        .then(|| CellGrid::new(settings.layout, CellGrid::default_side(settings.layout)));
-    windows
-        .into_iter()
-        .map(|w| {
-            let ff = flat_field(settings.layout, settings.scene, w.depth_m);
-            let a = settings.bins.offset_s + w.first_bin as f64 * settings.bins.bin_width_s;
-            let b = settings.bins.offset_s + w.end_bin as f64 * settings.bins.bin_width_s;
-            let fraction = gaussian_fraction(w.centroid_s, sigma, a, b).max(1e-12);
-            reconstruct_slice(
-                settings,
-                patterns,
-                histograms,
-                m,
-                w,
-                &ff,
-                fraction,
-                grid.as_ref(),
-            )
-        })
-        .collect()
+    let plan = plan_frame(settings, histograms);
+    reconstruct_planned(settings, &plan, patterns, histograms)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn reconstruct_slice(
+/// One slice's data: which patterns count and their buckets.
+struct SliceData {
+    used: Vec<usize>,
+    bucket: Vec<f64>,
+    saturated: usize,
+}
+
+/// Reconstructs the slices of `plan`. The correlation methods share one pass of the grouped
+/// table kernel among all slices that use the same patterns (every slice, unless the detector
+/// saturated in some), with one weight vector per slice.
+pub fn reconstruct_planned(
     settings: &ReconSettings<'_>,
+    plan: &FramePlan,
     patterns: &PatternSet,
     histograms: &HistogramSet,
-    m: usize,
-    window: SliceWindow,
-    flat: &[f64],
-    fraction: f64,
-    grid: Option<&CellGrid>,
-) -> SliceResult {
+) -> Vec<SliceResult> {
+    let m = patterns.len().min(histograms.len());
     let n = patterns.cells();
-    let mut used = Vec::with_capacity(m);
-    let mut bucket = Vec::with_capacity(m);
-    let mut saturated = 0;
-    for i in 0..m {
-        let row = &histograms.row(i)[window.first_bin..window.end_bin];
-        let flagged = histograms.saturated.get(i).copied().unwrap_or(false);
-        if flagged
-            || settings
-                .saturation_counts
-                .is_some_and(|cap| row.iter().any(|&c| c >= cap))
-        {
-            saturated += 1;
+    let windows: Vec<SliceWindow> = plan.slices.iter().map(|s| s.window.clone()).collect();
+    let data = frame_data(settings, histograms, m, &windows);
+    let mut results: Vec<Option<SliceResult>> = vec![None; plan.slices.len()];
+    // Slices whose data allow an image, grouped by identical pattern lists for the kernel.
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for (i, (slice, d)) in plan.slices.iter().zip(&data).enumerate() {
+        if let Some(reason) = unusable(d, m) {
+            results[i] = Some(empty_slice(&slice.window, n, d, reason, n));
             continue;
         }
-        used.push(i);
-        bucket.push(row.iter().map(|&c| f64::from(c)).sum::<f64>());
+        match groups.iter_mut().find(|g| data[g[0]].used == d.used) {
+            Some(g) => g.push(i),
+            None => groups.push(vec![i]),
+        }
     }
-    let empty = |reason: String, unmod: usize| SliceResult {
+    let grid = (settings.method == Method::Tv && !groups.is_empty())
+        .then(|| CellGrid::new(settings.layout, CellGrid::default_side(settings.layout)));
+    for group in groups {
+        for (i, r) in reconstruct_group(settings, plan, patterns, &data, &group, grid.as_ref()) {
+            results[i] = Some(r);
+        }
+    }
+    results.into_iter().flatten().collect()
+}
+
+/// The patterns a slice uses (those not saturated inside its window, among the first `m`) and
+/// their buckets: the data every method starts from.
+pub fn slice_buckets(
+    settings: &ReconSettings<'_>,
+    histograms: &HistogramSet,
+    m: usize,
+    window: &SliceWindow,
+) -> (Vec<usize>, Vec<f64>) {
+    let m = m.min(histograms.len());
+    let d = slice_data(settings, histograms, m, window);
+    (d.used, d.bucket)
+}
+
+fn slice_data(
+    settings: &ReconSettings<'_>,
+    histograms: &HistogramSet,
+    m: usize,
+    window: &SliceWindow,
+) -> SliceData {
+    frame_data(settings, histograms, m, std::slice::from_ref(window))
+        .pop()
+        .unwrap_or(SliceData {
+            used: Vec::new(),
+            bucket: Vec::new(),
+            saturated: 0,
+        })
+}
+
+/// Every slice's data in one pass over the histograms, each row read once for all windows (the
+/// histograms are the largest array here; this pass is bound by reading them). Counts are summed
+/// exactly in u64.
+fn frame_data(
+    settings: &ReconSettings<'_>,
+    histograms: &HistogramSet,
+    m: usize,
+    windows: &[SliceWindow],
+) -> Vec<SliceData> {
+    let mut data: Vec<SliceData> = windows
+        .iter()
+        .map(|_| SliceData {
+            used: Vec::with_capacity(m),
+            bucket: Vec::with_capacity(m),
+            saturated: 0,
+        })
+        .collect();
+    let cap = settings.saturation_counts.unwrap_or(u32::MAX);
+    let check = settings.saturation_counts.is_some();
+    for i in 0..m {
+        let row = histograms.row(i);
+        let flagged = histograms.saturated.get(i).copied().unwrap_or(false);
+        for (d, w) in data.iter_mut().zip(windows) {
+            let bins = row.get(w.first_bin..w.end_bin).unwrap_or(&[]);
+            let sum: u64 = bins.iter().map(|&c| u64::from(c)).sum();
+            // No early exit, so it vectorises; the window is in L1 after the sum.
+            let over = check && bins.iter().fold(false, |a, &c| a | (c >= cap));
+            if flagged || over {
+                d.saturated += 1;
+            } else {
+                d.used.push(i);
+                d.bucket.push(sum as f64);
+            }
+        }
+    }
+    data
+}
+
+/// Why a slice cannot carry an image before any correlation is computed.
+fn unusable(d: &SliceData, m: usize) -> Option<String> {
+    if d.used.len() < 2 {
+        return Some(if d.saturated > 0 {
+            format!(
+                "the detector saturated in {} of {m} patterns inside this slice; fewer than 2 usable patterns remain",
+                d.saturated
+            )
+        } else {
+            format!("{} pattern(s): a correlation needs at least 2", d.used.len())
+        });
+    }
+    let (mean, var) = mean_and_variance(&d.bucket);
+    if var.is_nan() || var <= 0.0 || var.sqrt() <= 1e-13 * mean.abs() {
+        return Some("the bucket does not vary across patterns: no image in this slice".into());
+    }
+    None
+}
+
+fn empty_slice(
+    window: &SliceWindow,
+    n: usize,
+    d: &SliceData,
+    reason: String,
+    unmodulated: usize,
+) -> SliceResult {
+    SliceResult {
         window: window.clone(),
         cells: vec![0.0; n],
         empty_reason: Some(reason),
-        patterns_used: used.len(),
-        patterns_saturated: saturated,
-        unmodulated_cells: unmod,
+        patterns_used: d.used.len(),
+        patterns_saturated: d.saturated,
+        unmodulated_cells: unmodulated,
         solver: None,
-    };
-    if used.len() < 2 {
-        let why = if saturated > 0 {
-            format!("the detector saturated in {saturated} of {m} patterns inside this slice; fewer than 2 usable patterns remain")
-        } else {
-            format!("{} pattern(s): a correlation needs at least 2", used.len())
-        };
-        return empty(why, n);
     }
+}
+
+/// Mean and population variance, two passes (the second centred).
+fn mean_and_variance(values: &[f64]) -> (f64, f64) {
+    let count = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / count;
+    let var = values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / count;
+    (mean, var)
+}
+
+fn centred(values: &[f64]) -> Vec<f64> {
+    let (mean, _) = mean_and_variance(values);
+    values.iter().map(|v| v - mean).collect()
+}
+
+/// Reconstructs the slices `group` (indices into `plan`), which all use the same patterns.
+fn reconstruct_group(
+    settings: &ReconSettings<'_>,
+    plan: &FramePlan,
+    patterns: &PatternSet,
+    data: &[SliceData],
+    group: &[usize],
+    grid: Option<&CellGrid>,
+) -> Vec<(usize, SliceResult)> {
+    let n = patterns.cells();
+    let used = &data[group[0]].used;
     let mf = used.len() as f64;
-    let mean_b = bucket.iter().sum::<f64>() / mf;
-    let centred: Vec<f64> = bucket.iter().map(|b| b - mean_b).collect();
-    let var_b = centred.iter().map(|b| b * b).sum::<f64>() / mf;
-    if var_b.is_nan() || var_b <= 0.0 || var_b.sqrt() <= 1e-13 * mean_b.abs() {
-        return empty(
-            "the bucket does not vary across patterns: no image in this slice".into(),
-            0,
-        );
+    let dgi = settings.method == Method::Dgi;
+    // Weight vectors for the kernel: every slice's centred bucket, then (DGI) every slice's
+    // centred pattern power under its flat field.
+    // The solvers need only the lit counts from here.
+    let correlates = matches!(settings.method, Method::Gi | Method::Dgi);
+    let mut weights: Vec<Vec<f64>> = if correlates {
+        group.iter().map(|&i| centred(&data[i].bucket)).collect()
+    } else {
+        Vec::new()
+    };
+    let mut mean_power = Vec::new();
+    if dgi {
+        let flats: Vec<&[f64]> = group.iter().map(|&i| &plan.slices[i].flat[..]).collect();
+        let powers = pattern_sums_parallel(patterns, used, &flats).unwrap_or_default();
+        for p in powers {
+            mean_power.push(p.iter().sum::<f64>() / mf);
+            weights.push(centred(&p));
+        }
     }
-    // One pass over the lit bits: per cell, how often it is lit and the centred-bucket sum.
-    let mut lit = vec![0u32; n];
-    let mut g = vec![0f64; n];
-    let mut power = vec![0f64; used.len()];
-    for (k, &i) in used.iter().enumerate() {
-        let b = centred[k];
-        let mut s = 0.0;
-        for_each_lit(patterns.pattern(i), n, |c| {
-            lit[c] += 1;
-            g[c] += b;
-            s += flat[c];
-        });
-        power[k] = s;
-    }
-    let mean_x: Vec<f64> = lit.iter().map(|&l| f64::from(l) / mf).collect();
-    let unmodulated = lit
+    let refs: Vec<&[f64]> = weights.iter().map(Vec::as_slice).collect();
+    let sums = match lit_sums_parallel(patterns, used, &refs) {
+        Ok(s) => s,
+        Err(e) => {
+            return group
+                .iter()
+                .map(|&i| {
+                    let reason = format!("the correlation kernel refused the data: {e}");
+                    (i, empty_slice(&plan.slices[i].window, n, &data[i], reason, 0))
+                })
+                .collect();
+        }
+    };
+    let unmodulated = sums
+        .lit
         .iter()
         .filter(|&&l| l == 0 || l as usize == used.len())
         .count();
-    if unmodulated == n {
-        return empty(
-            "the patterns do not vary: every cell is lit in all or in none of them".into(),
-            unmodulated,
-        );
-    }
-    let k = f64::from(settings.pulses_per_pattern) * fraction;
-    let mut out = vec![0f64; n];
-    let mut solver = None;
-    match settings.method {
-        Method::Gi => {
-            for c in 0..n {
-                let var_c = mean_x[c] * (1.0 - mean_x[c]);
-                if var_c > 0.0 && flat[c] > 0.0 {
-                    out[c] = g[c] / mf / (var_c * flat[c] * k);
-                }
+    let mean_x: Vec<f64> = sums.lit.iter().map(|&l| f64::from(l) / mf).collect();
+    group
+        .iter()
+        .enumerate()
+        .map(|(j, &i)| {
+            let slice = &plan.slices[i];
+            let d = &data[i];
+            if unmodulated == n {
+                let reason =
+                    "the patterns do not vary: every cell is lit in all or in none of them";
+                return (
+                    i,
+                    empty_slice(&slice.window, n, d, reason.into(), unmodulated),
+                );
             }
-        }
-        Method::Dgi => {
-            let mean_s = power.iter().sum::<f64>() / mf;
-            let mut cov_s = vec![0f64; n];
-            for (kk, &i) in used.iter().enumerate() {
-                let s = power[kk] - mean_s;
-                for_each_lit(patterns.pattern(i), n, |c| cov_s[c] += s);
-            }
-            let signal = (mean_b
-                - window.floor_per_bin * (window.end_bin - window.first_bin) as f64)
-                .max(0.0);
-            let ratio = if mean_s > 0.0 { signal / mean_s } else { 0.0 };
-            let mean_rho = ratio / k;
-            for c in 0..n {
-                let var_c = mean_x[c] * (1.0 - mean_x[c]);
-                if var_c > 0.0 && flat[c] > 0.0 {
-                    let gd = (g[c] - ratio * cov_s[c]) / mf;
-                    out[c] = gd / (var_c * flat[c] * k) + mean_rho;
-                }
-            }
-        }
-        Method::Cgls | Method::Tv => {
-            let problem = CellProblem::new(patterns, &used, &bucket, flat, k);
-            let solution = if settings.method == Method::Cgls {
-                cgls(&problem, &CglsOptions::default())
-            } else {
-                let own;
-                let grid = match grid {
-                    Some(g) => g,
-                    None => {
-                        own =
-                            CellGrid::new(settings.layout, CellGrid::default_side(settings.layout));
-                        &own
+            let flat = &slice.flat;
+            let k = slice.scale;
+            let no_sums = Vec::new();
+            let g = sums.sums.get(j).unwrap_or(&no_sums);
+            let mut out = vec![0f64; n];
+            let mut solver = None;
+            match settings.method {
+                Method::Gi if g.len() == n => {
+                    for c in 0..n {
+                        let var_c = mean_x[c] * (1.0 - mean_x[c]);
+                        if var_c > 0.0 && flat[c] > 0.0 {
+                            out[c] = g[c] / mf / (var_c * flat[c] * k);
+                        }
                     }
-                };
-                tv(&problem, grid, &TvOptions::default())
-            };
-            if solution.cells.len() == n {
-                out = solution.cells;
+                }
+                Method::Dgi if g.len() == n => {
+                    let cov_s = sums.sums.get(group.len() + j).unwrap_or(&no_sums);
+                    let mean_b = d.bucket.iter().sum::<f64>() / mf;
+                    let mean_s = mean_power.get(j).copied().unwrap_or(0.0);
+                    let window = &slice.window;
+                    let signal = (mean_b
+                        - window.floor_per_bin * (window.end_bin - window.first_bin) as f64)
+                        .max(0.0);
+                    let ratio = if mean_s > 0.0 { signal / mean_s } else { 0.0 };
+                    let mean_rho = ratio / k;
+                    for c in 0..n.min(cov_s.len()) {
+                        let var_c = mean_x[c] * (1.0 - mean_x[c]);
+                        if var_c > 0.0 && flat[c] > 0.0 {
+                            let gd = (g[c] - ratio * cov_s[c]) / mf;
+                            out[c] = gd / (var_c * flat[c] * k) + mean_rho;
+                        }
+                    }
+                }
+                Method::Gi | Method::Dgi => {}
+                Method::Cgls | Method::Tv => {
+                    let problem = CellProblem::new(patterns, used, &d.bucket, flat, k);
+                    let solution = if settings.method == Method::Cgls {
+                        cgls(&problem, &CglsOptions::default())
+                    } else {
+                        let own;
+                        let grid = match grid {
+                            Some(g) => g,
+                            None => {
+                                own = CellGrid::new(
+                                    settings.layout,
+                                    CellGrid::default_side(settings.layout),
+                                );
+                                &own
+                            }
+                        };
+                        tv(&problem, grid, &TvOptions::default())
+                    };
+                    if solution.cells.len() == n {
+                        out = solution.cells;
+                    }
+                    solver = Some(solution.diagnostics);
+                }
             }
-            solver = Some(solution.diagnostics);
-        }
-    }
-    SliceResult {
-        window,
-        cells: out,
-        empty_reason: None,
-        patterns_used: used.len(),
-        patterns_saturated: saturated,
-        unmodulated_cells: unmodulated,
-        solver,
-    }
+            (
+                i,
+                SliceResult {
+                    window: slice.window.clone(),
+                    cells: out,
+                    empty_reason: None,
+                    patterns_used: used.len(),
+                    patterns_saturated: d.saturated,
+                    unmodulated_cells: unmodulated,
+                    solver,
+                },
+            )
+        })
+        .collect()
 }
 
 /// Calls `f` with the index of every set bit among the first `n` bits of `words`.
@@ -525,6 +719,191 @@ mod tests {
         )
     }
 
+    /// One slice reconstructed with a given window and flat field and a unit scale.
+    fn planned_one(
+        settings: &ReconSettings<'_>,
+        patterns: &PatternSet,
+        histograms: &HistogramSet,
+        window: SliceWindow,
+        flat: Vec<f64>,
+    ) -> SliceResult {
+        let plan = FramePlan {
+            slices: vec![PlannedSlice {
+                window,
+                flat,
+                scale: 1.0,
+            }],
+        };
+        let mut results = reconstruct_planned(settings, &plan, patterns, histograms);
+        assert_eq!(results.len(), 1);
+        results.remove(0)
+    }
+
+    /// GI and DGI as the plain per-slice loops over lit bits: the definition the grouped,
+    /// kernel-based frame path must reproduce.
+    fn reference_slice(
+        method: Method,
+        patterns: &PatternSet,
+        histograms: &HistogramSet,
+        slice: &PlannedSlice,
+        cap: u32,
+    ) -> Vec<f64> {
+        let n = patterns.cells();
+        let w = &slice.window;
+        let (mut used, mut bucket) = (Vec::new(), Vec::new());
+        for i in 0..patterns.len() {
+            let row = &histograms.row(i)[w.first_bin..w.end_bin];
+            if row.iter().all(|&c| c < cap) {
+                used.push(i);
+                bucket.push(row.iter().map(|&c| f64::from(c)).sum::<f64>());
+            }
+        }
+        let mf = used.len() as f64;
+        let mean_b = bucket.iter().sum::<f64>() / mf;
+        let (mut lit, mut g, mut power) = (vec![0f64; n], vec![0f64; n], Vec::new());
+        for (k, &i) in used.iter().enumerate() {
+            let mut s = 0.0;
+            for_each_lit(patterns.pattern(i), n, |c| {
+                lit[c] += 1.0;
+                g[c] += bucket[k] - mean_b;
+                s += slice.flat[c];
+            });
+            power.push(s);
+        }
+        let mean_s = power.iter().sum::<f64>() / mf;
+        let mut cov = vec![0f64; n];
+        for (k, &i) in used.iter().enumerate() {
+            for_each_lit(patterns.pattern(i), n, |c| cov[c] += power[k] - mean_s);
+        }
+        let signal = (mean_b - w.floor_per_bin * (w.end_bin - w.first_bin) as f64).max(0.0);
+        let ratio = signal / mean_s;
+        (0..n)
+            .map(|c| {
+                let x = lit[c] / mf;
+                let var = x * (1.0 - x);
+                let denominator = var * slice.flat[c] * slice.scale;
+                match method {
+                    Method::Gi => g[c] / mf / denominator,
+                    _ => (g[c] - ratio * cov[c]) / mf / denominator + ratio / slice.scale,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_separable_flat_field_is_the_per_mirror_sum() {
+        let scene = Scene::builtin("paper").expect("scene");
+        for spec in [LayoutSpec::retina(8, 40, 25.0), LayoutSpec::cartesian(24, 24, 40.0)] {
+            let layout = spec.build().expect("layout");
+            let proj = layout.projection();
+            for depth in [6.0, 9.0, 2500.0] {
+                let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, depth);
+                let on_axis = detected_per_mm2(&scene, 0.0, depth) * proj.mirror_area_mm2();
+                let fast = flat_field(&layout, &scene, depth);
+                for (cell, got) in layout.cells().iter().zip(&fast) {
+                    let want: f64 = cell
+                        .mirrors
+                        .mirrors()
+                        .map(|(r, c)| {
+                            let (x, y) = proj.mirror_center_mm(r, c);
+                            (-2.0 * (x * x + y * y) / (w * w)).exp()
+                        })
+                        .sum::<f64>()
+                        * on_axis;
+                    assert!((got - want).abs() <= 1e-12 * want, "{got} vs {want}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_grouped_frame_path_matches_the_per_slice_loops() {
+        let layout = LayoutSpec::cartesian(16, 16, 25.0).build().expect("layout");
+        let n = layout.len();
+        // More patterns than one parallel piece, and not a multiple of the 32-pattern set.
+        let m = super::super::kernels::PARALLEL_CHUNK + 77;
+        let p = PatternSet::bernoulli(5, m, n);
+        let nb = 100;
+        let mut counts = vec![0u32; m * nb];
+        let cap = 1000;
+        for i in 0..m {
+            let (mut near, mut far) = (0u32, 0u32);
+            for_each_lit(p.pattern(i), n, |c| {
+                near += (c % 7) as u32;
+                far += (c % 5 == 0) as u32;
+            });
+            for b in 20..24 {
+                counts[i * nb + b] = 100 + near / 4 + b as u32;
+            }
+            for b in 60..64 {
+                counts[i * nb + b] = 3 + far / 4;
+            }
+            // Every 9th pattern saturates the near slice only: the slices use different patterns.
+            if i % 9 == 0 {
+                counts[i * nb + 21] = cap;
+            }
+        }
+        let h = HistogramSet {
+            bins: nb,
+            counts,
+            saturated: Vec::new(),
+        };
+        let window = |first_bin, end_bin| SliceWindow {
+            first_bin,
+            end_bin,
+            centroid_s: 0.0,
+            depth_m: 6.0,
+            floor_per_bin: 0.5,
+        };
+        let flat = |k: usize| -> Vec<f64> { (0..n).map(|c| 1.0 + ((c + k) % 3) as f64).collect() };
+        let plan = FramePlan {
+            slices: vec![
+                PlannedSlice {
+                    window: window(20, 24),
+                    flat: flat(0),
+                    scale: 0.7,
+                },
+                PlannedSlice {
+                    window: window(60, 64),
+                    flat: flat(1),
+                    scale: 1.3,
+                },
+                PlannedSlice {
+                    window: window(60, 64),
+                    flat: flat(2),
+                    scale: 0.9,
+                },
+            ],
+        };
+        let scene = Scene::builtin("pentagram").expect("scene");
+        for method in [Method::Gi, Method::Dgi] {
+            let settings = ReconSettings {
+                layout: &layout,
+                scene: &scene,
+                bins: bins(nb as u32),
+                pulses_per_pattern: 1,
+                saturation_counts: Some(cap),
+                method,
+                max_slices: 4,
+            };
+            let results = reconstruct_planned(&settings, &plan, &p, &h);
+            assert_eq!(results.len(), 3);
+            assert_eq!(results[0].patterns_saturated, m.div_ceil(9));
+            assert_eq!(results[1].patterns_saturated, 0);
+            for (r, slice) in results.iter().zip(&plan.slices) {
+                assert!(r.empty_reason.is_none(), "{:?}", r.empty_reason);
+                let want = reference_slice(method, &p, &h, slice, cap);
+                let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
+                for (got, want) in r.cells.iter().zip(&want) {
+                    assert!(
+                        (got - want).abs() <= 1e-12 * scale,
+                        "{method:?}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn centred_correlation_survives_a_huge_pedestal() {
         let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
@@ -547,7 +926,7 @@ mod tests {
             method: Method::Gi,
             max_slices: 4,
         };
-        let r = reconstruct_slice(&settings, &p, &h, 4000, w, &flat, 1.0, None);
+        let r = planned_one(&settings, &p, &h, w, flat);
         assert!(r.empty_reason.is_none());
         let m = super::super::metrics::image_metrics(&r.cells, &rho);
         assert!(m.snr_db.expect("truth") > 10.0, "{m:?}");
@@ -573,7 +952,7 @@ mod tests {
                 method,
                 max_slices: 4,
             };
-            let r = reconstruct_slice(&settings, &p, &h, 4000, w.clone(), &[1.0; 64], 1.0, None);
+            let r = planned_one(&settings, &p, &h, w.clone(), vec![1.0; 64]);
             assert!(r.empty_reason.is_none());
             assert!(r.cells.iter().all(|v| v.is_finite()));
             let m = super::super::metrics::image_metrics(&r.cells, &rho);
