@@ -5,7 +5,8 @@
 //! Every figure is the median of at least 21 repeats, single thread.
 
 use r3dcgi::imaging::kernels::{
-    lit_sums, lit_sums_reference, pattern_sums, pattern_sums_reference, StreamingCorrelator,
+    lit_sums, lit_sums_counts, lit_sums_reference, pattern_sums, pattern_sums_reference,
+    StreamingCorrelator,
 };
 use r3dcgi::imaging::patterns::PatternSet;
 use std::hint::black_box;
@@ -106,6 +107,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let t_fast = median(REPEATS, || {
             black_box(lit_sums(&set, &used, black_box(&refs)).ok());
         });
+        // Photon-count buckets (0..=40, a few photons per bin over a slice window).
+        let counts: Vec<Vec<u64>> = ws
+            .iter()
+            .map(|v| v.iter().map(|x| (x.abs() as u64) % 41).collect())
+            .collect();
+        let count_refs: Vec<&[u64]> = counts.iter().map(|v| &v[..]).collect();
+        let t_counts = median(REPEATS, || {
+            black_box(lit_sums_counts(&set, &used, black_box(&count_refs)).ok());
+        });
         let t_pref = median(REPEATS, || {
             black_box(pattern_sums_reference(&set, &used, black_box(&flats)).ok());
         });
@@ -146,6 +156,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             t_ref.as_secs_f64() / t_fast.as_secs_f64(),
             micros(w.target_frame),
             if t_fast <= w.target_frame { "met" } else { "MISSED" }
+        );
+        println!(
+            "  lit_sums_counts     (integer buckets 0..=40, 16-bit lanes)   {:>8.1} us",
+            micros(t_counts)
         );
         println!(
             "  pattern_sums (x{SLICES}) reference {:>9.1} us   fast {:>8.1} us   x{:.1}",

@@ -7,12 +7,18 @@
 //! operation; a [`RunControl`] aborts a step in flight (cancel, safety stop, shutdown). On any
 //! failure, stop or the end of the run the rig is made safe (laser disarmed, DMD parked), and
 //! everything measured up to then is kept.
+//!
+//! A simulated DMD that holds the run's pattern sequence itself
+//! ([`r3dcgi_sim::devices::PatternSequence`]) gets no frames: it is parked once to rewind, then
+//! shows pattern m at its m-th mirror reset, and drawing 1024 x 768 frames nobody reads is
+//! skipped.
 
 use crate::imaging::layout::Layout;
 use crate::imaging::patterns::{pattern_bits, render_frame, PatternFamily, PatternSet};
 use r3dcgi_drivers::{
-    BinSettings, DeviceRole, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig, SafetyReport,
+    BinSettings, DeviceRole, Dmd, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig, SafetyReport,
 };
+use r3dcgi_sim::devices::PATTERN_SEQUENCE_SETTING;
 use serde::Serialize;
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
@@ -214,6 +220,21 @@ impl Deadlines {
     }
 }
 
+/// The key under which a simulated DMD that holds `plan`'s patterns over `cells` cells describes
+/// its sequence (see [`r3dcgi_sim::devices::PatternSequence`]).
+pub fn pattern_sequence_key(plan: &AcquisitionPlan, cells: usize) -> String {
+    format!("{:?}/seed {}/{cells} cells", plan.family, plan.seed)
+}
+
+/// Whether `dmd` holds this run's patterns itself, so that no frame need be drawn or uploaded:
+/// only when the sequence it describes is exactly the one the plan would generate.
+fn holds_sequence(dmd: &dyn Dmd, key: &str) -> bool {
+    dmd.describe()
+        .settings
+        .iter()
+        .any(|s| s.name == PATTERN_SEQUENCE_SETTING && s.value.as_str() == Some(key))
+}
+
 /// Why a step did not complete.
 enum StepError {
     /// The device failed or missed its deadline.
@@ -411,17 +432,33 @@ async fn run_patterns(
     let mut next_bits = vec![0u64; words];
     let mut frame = DmdFrame::dark();
     pattern_bits(plan.family, plan.seed, 0, layout.len(), &mut bits);
-    render_frame(layout, &bits, &mut frame);
-    step(
-        control,
-        DeviceRole::Dmd,
-        "load_frame",
-        d.load_frame,
-        Some(0),
-        me,
-        dmd.load_frame(&frame),
-    )
-    .await?;
+    // A DMD that holds the sequence shows pattern m at its m-th reset after a park; parking
+    // before the laser is armed emits nothing.
+    let sequenced = holds_sequence(dmd.as_ref(), &pattern_sequence_key(plan, layout.len()));
+    if sequenced {
+        step(
+            control,
+            DeviceRole::Dmd,
+            "park",
+            d.setup,
+            None,
+            me,
+            dmd.park(),
+        )
+        .await?;
+    } else {
+        render_frame(layout, &bits, &mut frame);
+        step(
+            control,
+            DeviceRole::Dmd,
+            "load_frame",
+            d.load_frame,
+            Some(0),
+            me,
+            dmd.load_frame(&frame),
+        )
+        .await?;
+    }
     permit().map_err(|m| interlock_error(m, Some(0)))?;
     step(
         control,
@@ -468,7 +505,9 @@ async fn run_patterns(
                 layout.len(),
                 &mut next_bits,
             );
-            render_frame(layout, &next_bits, &mut frame);
+            if !sequenced {
+                render_frame(layout, &next_bits, &mut frame);
+            }
         }
         // The burst and read-out of pattern m overlap the upload of pattern m + 1.
         let measure = async {
@@ -494,7 +533,7 @@ async fn run_patterns(
             .await
         };
         let upload = async {
-            if has_next {
+            if has_next && !sequenced {
                 step(
                     control,
                     DeviceRole::Dmd,
@@ -533,4 +572,81 @@ async fn run_patterns(
         std::mem::swap(&mut bits, &mut next_bits);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::imaging::layout::LayoutSpec;
+    use crate::imaging::recon::Method;
+    use crate::run::{self, Backend, SimulateRequest};
+    use r3dcgi_drivers::BinSettings;
+    use r3dcgi_sim::{Scene, SimTiming, SimWorld};
+
+    fn request(family: PatternFamily) -> SimulateRequest {
+        SimulateRequest {
+            scene: "pentagram".into(),
+            layout: LayoutSpec::cartesian(16, 16, 25.0),
+            sampling_ratio: 0.25,
+            seed: 11,
+            patterns: family,
+            method: Method::Gi,
+            pulses_per_pattern: 3,
+            repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
+            bins: BinSettings {
+                bin_width_s: run::DEFAULT_BIN_WIDTH_S,
+                bins: run::DEFAULT_BINS,
+                offset_s: 0.0,
+            },
+            image_size: 32,
+            timing: SimTiming::Fast,
+            backend: Backend::Sim,
+            faults: Vec::new(),
+            out: std::path::PathBuf::new(),
+        }
+    }
+
+    /// The same world without the stored sequence: every pattern goes through a drawn frame.
+    fn frame_rig(prepared: &run::PreparedRun) -> Rig {
+        let model = run::forward_model(prepared).expect("model");
+        SimWorld::new(model, prepared.spec.noise_seed, SimTiming::Fast).rig()
+    }
+
+    #[tokio::test]
+    async fn a_dmd_holding_the_sequence_records_what_uploaded_frames_would() {
+        for family in [
+            PatternFamily::Bernoulli,
+            PatternFamily::Complementary,
+            PatternFamily::Hadamard,
+        ] {
+            let scene = Scene::builtin("pentagram").expect("scene");
+            let prepared = run::prepare(&request(family), scene).expect("prepare");
+            let (mut stored, _) = run::open_sim_rig(&prepared, Backend::Sim, &[])
+                .await
+                .expect("rig");
+            let key = pattern_sequence_key(&prepared.plan, prepared.layout.len());
+            assert!(holds_sequence(stored.dmd.as_ref(), &key), "{family:?}");
+            let mut framed = frame_rig(&prepared);
+            assert!(!holds_sequence(framed.dmd.as_ref(), &key));
+            let stop = || Arc::new(AtomicBool::new(false));
+            let layout = &prepared.layout;
+            // Twice on the stored rig: the second run starts from the first pattern again.
+            for _ in 0..2 {
+                let a = acquire(&mut stored, layout, &prepared.plan, stop(), |_, _| {}).await;
+                let b = acquire(&mut framed, layout, &prepared.plan, stop(), |_, _| {}).await;
+                assert_eq!(a.status, RunStatus::Succeeded, "{:?}", a.error);
+                assert_eq!(a.histograms.len(), prepared.plan.patterns);
+                assert_eq!(a.patterns, b.patterns, "{family:?}");
+                assert_eq!(a.histograms, b.histograms, "{family:?}");
+                assert!(a.safety.dmd_parked && a.safety.laser_disarmed);
+            }
+            // A plan the stored sequence is not (another seed) uploads its frames instead.
+            let mut other = prepared.plan.clone();
+            other.seed += 1;
+            let a = acquire(&mut stored, layout, &other, stop(), |_, _| {}).await;
+            let b = acquire(&mut framed, layout, &other, stop(), |_, _| {}).await;
+            assert_eq!(a.status, RunStatus::Succeeded, "{:?}", a.error);
+            assert_eq!(a.histograms, b.histograms, "{family:?}");
+        }
+    }
 }

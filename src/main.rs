@@ -68,6 +68,11 @@ enum Command {
         /// Write results here instead of into DIR.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// How `cgls` stops: `discrepancy` at the Poisson noise level (regularised), `converged`
+        /// at convergence without damping, the exact least squares the peer check compares
+        /// (method cgls only).
+        #[arg(long, value_enum, default_value = "discrepancy")]
+        cgls_stop: CglsStopArg,
         /// Print summary.json to stdout.
         #[arg(long)]
         json: bool,
@@ -98,6 +103,35 @@ enum BenchCommand {
         /// Pattern seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Stage speeds: full-frame reconstruction (the paper's Table 4 cases), streaming, the
+    /// simulator, the solvers and the D4100 upload; single thread, and with rayon's threads.
+    Throughput {
+        /// Timed repeats per figure (the median is reported).
+        #[arg(long, default_value_t = 21)]
+        repeats: usize,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// gi, dgi and least squares against the numpy reference (bench/peers/reference.py) on
+    /// the same run folders: both times, their ratio and the largest relative difference.
+    Peers {
+        /// Run folders to compare on (default: simulate retina 8x40 at SR 1 and 2, cartesian
+        /// 32x32 at SR 2 and 64x64 at SR 1).
+        folders: Vec<PathBuf>,
+        /// Folder for the simulated runs, the per-method reconstructions and the script.
+        #[arg(long, default_value = "out/peers")]
+        out: PathBuf,
+        /// Timed repeats per reconstruction on both sides (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Python interpreter with numpy (default: $R3DCGI_PYTHON, else python3).
+        #[arg(long)]
+        python: Option<String>,
         /// Print the rows as JSON.
         #[arg(long)]
         json: bool,
@@ -202,6 +236,21 @@ impl From<MethodArg> for Method {
             MethodArg::Dgi => Method::Dgi,
             MethodArg::Cgls => Method::Cgls,
             MethodArg::Tv => Method::Tv,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum CglsStopArg {
+    Discrepancy,
+    Converged,
+}
+
+impl From<CglsStopArg> for run::CglsStop {
+    fn from(s: CglsStopArg) -> Self {
+        match s {
+            CglsStopArg::Discrepancy => run::CglsStop::Discrepancy,
+            CglsStopArg::Converged => run::CglsStop::Converged,
         }
     }
 }
@@ -586,8 +635,14 @@ fn main() -> ExitCode {
             dir,
             method,
             out,
+            cgls_stop,
             json,
-        } => match run::reconstruct_folder(&dir, method.map(Into::into), out.as_deref()) {
+        } => match run::reconstruct_folder_with(
+            &dir,
+            method.map(Into::into),
+            cgls_stop.into(),
+            out.as_deref(),
+        ) {
             Ok(summary) => {
                 if json {
                     outln!(
@@ -615,6 +670,14 @@ fn bench(command: BenchCommand) -> ExitCode {
             seed,
             json,
         } => bench_speed_error(scene, out, repeats, seed, json),
+        BenchCommand::Throughput { repeats, json } => bench_throughput(repeats, json),
+        BenchCommand::Peers {
+            folders,
+            out,
+            repeats,
+            python,
+            json,
+        } => bench_peers(folders, out, repeats, python, json),
         BenchCommand::Daemon {
             clients,
             poll_ms,
@@ -761,6 +824,162 @@ fn bench_speed_error(
         outln!("wrote {}", out.display());
     }
     ExitCode::SUCCESS
+}
+
+/// Runs a benchmark on a current-thread runtime behind a spinner that shows the stage it names;
+/// a failure is reported and turned into the exit code.
+fn with_spinner<T, F, Fut>(start: F) -> Result<T, ExitCode>
+where
+    F: FnOnce(Box<dyn FnMut(&str) + Send>) -> Fut,
+    Fut: std::future::Future<Output = r3dcgi::Result<T>>,
+{
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| runtime_error(format!("cannot start the runtime: {e}")))?;
+    let spinner = indicatif::ProgressBar::new_spinner();
+    spinner.enable_steady_tick(std::time::Duration::from_millis(120));
+    let progress = spinner.clone();
+    let result = runtime.block_on(start(Box::new(move |stage: &str| {
+        progress.set_message(stage.to_owned())
+    })));
+    match result {
+        Ok(r) => {
+            spinner.finish_and_clear();
+            Ok(r)
+        }
+        Err(e) => {
+            spinner.abandon();
+            Err(library_error(&e))
+        }
+    }
+}
+
+fn bench_throughput(repeats: usize, json: bool) -> ExitCode {
+    use r3dcgi::bench::throughput as tp;
+    if repeats == 0 || repeats > 10_000 {
+        return usage_error("--repeats must be in 1..=10000");
+    }
+    let options = tp::ThroughputOptions {
+        repeats,
+        ..tp::ThroughputOptions::default()
+    };
+    let report = match with_spinner(|progress| tp::throughput(&options, progress)) {
+        Ok(r) => r,
+        Err(code) => return code,
+    };
+    if json {
+        outln!(
+            "{}",
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        );
+        return ExitCode::SUCCESS;
+    }
+    outln!("machine: {}", report.machine);
+    outln!(
+        "frame (GI, 4 slices of the paper scene, SR {}; single thread | {} threads):",
+        options.sampling_ratio,
+        report.thread_count
+    );
+    for (name, f) in &report.frame {
+        let threaded = report
+            .threads
+            .frame
+            .get(name)
+            .map_or(f64::NAN, |t| t.seconds);
+        let paper = match (f.paper_seconds, f.speedup_over_paper) {
+            (Some(p), Some(x)) => format!("  paper {p:.4} s, {x:.0}x faster"),
+            _ => String::new(),
+        };
+        outln!(
+            "  {name:<16} {:>5} patterns {:>5} cells {} slices: {:>8.1} us | {:>8.1} us (of which buckets {:.1} us, kernel {:.1} us; setup {:.1} us){paper}",
+            f.patterns,
+            f.cells,
+            f.slices,
+            f.seconds * 1e6,
+            threaded * 1e6,
+            f.bucket_seconds * 1e6,
+            f.kernel_seconds * 1e6,
+            f.setup_seconds * 1e6
+        );
+    }
+    outln!("streaming (one pattern folded in, 4 slices):");
+    for (name, s) in &report.streaming {
+        outln!(
+            "  {name:<16} {:.3} us per pattern, snapshot {:.1} us, max rel. difference to batch {:.1e}",
+            s.seconds_per_pattern * 1e6,
+            s.snapshot_seconds * 1e6,
+            s.max_relative_difference
+        );
+    }
+    outln!("solver (pentagram, cartesian 64x64 over 25 mm, one slice):");
+    for (name, s) in &report.solver {
+        let snr = s.snr_db.map_or("-".to_owned(), |v| format!("{v:.2} dB"));
+        outln!("  {name:<16} {:>9.2} ms  snr {snr}", s.seconds * 1e3);
+    }
+    outln!(
+        "simulator: {:.0} patterns/s ({} patterns, paper scene, retina 8x40)",
+        report.simulator.patterns_per_s,
+        report.simulator.patterns
+    );
+    outln!(
+        "upload: {:.0} frames/s against the emulator, {:.0} bytes and {:.1} transfers per frame; USB 2.0 bulk limit {:.0} frames/s",
+        report.upload.frames_per_s,
+        report.upload.bytes_per_frame,
+        report.upload.transfers_per_frame,
+        report.upload.usb2_limit_frames_per_s
+    );
+    ExitCode::SUCCESS
+}
+
+fn bench_peers(
+    folders: Vec<PathBuf>,
+    out: PathBuf,
+    repeats: usize,
+    python: Option<String>,
+    json: bool,
+) -> ExitCode {
+    use r3dcgi::bench::peers as pe;
+    if repeats == 0 || repeats > 1000 {
+        return usage_error("--repeats must be in 1..=1000");
+    }
+    let defaults = pe::PeersOptions::default();
+    let options = pe::PeersOptions {
+        folders,
+        out,
+        repeats,
+        python: python.unwrap_or(defaults.python.clone()),
+        ..defaults
+    };
+    let rows = match with_spinner(|progress| pe::peers(&options, progress)) {
+        Ok(r) => r,
+        Err(code) => return code,
+    };
+    if json {
+        outln!(
+            "{}",
+            serde_json::to_string_pretty(&rows).unwrap_or_default()
+        );
+    } else {
+        if let Some(r) = rows.first() {
+            // numpy's BLAS threads change its times more than anything else on a small machine.
+            let blas = std::env::var("OPENBLAS_NUM_THREADS").unwrap_or_else(|_| "unset".into());
+            outln!(
+                "numpy {}, {repeats} repeats (medians), OPENBLAS_NUM_THREADS {blas}",
+                r.numpy
+            );
+        }
+        outln!("{}", pe::to_markdown(&rows));
+    }
+    if rows.iter().all(|r| r.ok) {
+        ExitCode::SUCCESS
+    } else {
+        eprintln!(
+            "error: r3dcgi and the numpy reference differ by more than {:e} (relative) somewhere",
+            pe::TOLERANCE
+        );
+        ExitCode::from(1)
+    }
 }
 
 /// A fresh scratch directory for a benchmark's daemon data.

@@ -3,14 +3,20 @@
 //! Folder contents: `spec.json` (everything needed to repeat or re-reconstruct the run),
 //! `patterns.npy` (M x cells, u8 0/1), `histograms.npy` (M x bins, u32), per slice `k`
 //! `slice_<k>.npy`, `slice_<k>_logpolar.npy` (retina layouts), `slice_<k>.png`, `cells_<k>.npy`,
-//! `truth_cells_<k>.npy` (the truth on the cells, what the metrics compare with), `truth_<k>.npy`, then `depth.npy`, `depth.png` and `summary.json`.
+//! `truth_cells_<k>.npy` (the truth on the cells, what the metrics compare with), `flat_<k>.npy`
+//! (the flat field the slice's estimate was divided by), `truth_<k>.npy`, then `depth.npy`,
+//! `depth.png` and `summary.json`.
 
 use crate::acquire::{acquire, AcquisitionOutcome, AcquisitionPlan, RunError, RunStatus};
 use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec, LayoutSummary};
 use crate::imaging::metrics::{image_metrics, redundancy};
 use crate::imaging::patterns::{PatternFamily, PatternSet};
-use crate::imaging::recon::{reconstruct, HistogramSet, Method, ReconSettings, SliceResult};
+use crate::imaging::recon::{
+    plan_frame, reconstruct, reconstruct_planned, slice_buckets, FramePlan, HistogramSet, Method,
+    ReconSettings, SliceResult,
+};
+use crate::imaging::solvers::{cgls, CellProblem, CglsOptions, ColumnScaling, SolveDiagnostics};
 use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
 use crate::render;
 use ndarray::Array2;
@@ -215,6 +221,21 @@ pub struct SliceSummary {
     pub patterns_used: usize,
     /// Patterns dropped because the detector saturated in the slice.
     pub patterns_saturated: usize,
+    /// First histogram bin of the slice window.
+    pub first_bin: usize,
+    /// One past the last bin of the slice window.
+    pub end_bin: usize,
+    /// Background per bin per pattern (the noise floor `dgi` subtracts), counts.
+    pub floor_per_bin: f64,
+    /// Pulses per pattern times the fraction of the return inside the window: with the flat
+    /// field in `flat_<k>.npy` it turns a reflectivity into expected counts in the window.
+    pub scale: f64,
+    /// The count at or above which a bin counted as saturated (patterns with such a bin in the
+    /// window, or flagged in `saturated.npy`, are not used).
+    pub saturation_counts: u32,
+    /// For `cgls` and `tv`: iterations, final residual and why the solver stopped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub solver: Option<SolveDiagnostics>,
 }
 
 /// Wall times of a run.
@@ -249,6 +270,9 @@ pub struct Summary {
     pub seed: u64,
     /// Reconstruction method.
     pub method: Method,
+    /// For `cgls`: how the iteration was stopped.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cgls_stop: Option<CglsStop>,
     /// Histogram bin width, s.
     pub bin_width_s: f64,
     /// Depth slices.
@@ -397,6 +421,23 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
     })
 }
 
+/// The simulated world's physics for a prepared run: the scene seen through the layout's cells
+/// (their mirror sets tell the model which mirrors ever switch together).
+pub fn forward_model(prepared: &PreparedRun) -> Result<ForwardModel> {
+    let hints: Vec<MirrorSet> = prepared
+        .layout
+        .cells()
+        .iter()
+        .map(|c| c.mirrors.clone())
+        .collect();
+    Ok(ForwardModel::new(
+        &prepared.scene,
+        prepared.layout.projection(),
+        &hints,
+        prepared.plan.bins,
+    )?)
+}
+
 /// A rig on the simulated world of `prepared`: the simulated devices, or the real drivers on the
 /// emulators (returned too: they run as long as that value lives).
 pub async fn open_sim_rig(
@@ -404,21 +445,31 @@ pub async fn open_sim_rig(
     backend: Backend,
     faults: &[Injection],
 ) -> Result<(Rig, Option<EmulatedRig>)> {
-    let hints: Vec<MirrorSet> = prepared
-        .layout
-        .cells()
-        .iter()
-        .map(|c| c.mirrors.clone())
-        .collect();
-    let model = ForwardModel::new(
-        &prepared.scene,
-        prepared.layout.projection(),
-        &hints,
-        prepared.plan.bins,
-    )?;
+    let model = forward_model(prepared)?;
     let world = SimWorld::new(model, prepared.spec.noise_seed, prepared.spec.timing)
         .with_faults(FaultPlan::new(faults));
     match backend {
+        Backend::Sim if prepared.spec.timing == SimTiming::Fast => {
+            // The simulated DMD holds the run's patterns, so the engine draws no frames for it
+            // (the emulated D4100 gets real frames over its real protocol, as hardware would).
+            // Realistic timing keeps the uploads: their duration is part of what it imitates.
+            let (family, seed, cells) = (
+                prepared.plan.family,
+                prepared.plan.seed,
+                prepared.layout.len(),
+            );
+            let sequence = r3dcgi_sim::devices::PatternSequence::new(
+                crate::acquire::pattern_sequence_key(&prepared.plan, cells),
+                cells,
+                Arc::new(move |m, out: &mut [u64]| {
+                    crate::imaging::patterns::pattern_bits(family, seed, m, cells, out)
+                }),
+            );
+            let world = world
+                .with_pattern_sequence(sequence)
+                .map_err(|e| Error::invalid("backend", e.to_string()))?;
+            Ok((world.rig(), None))
+        }
         Backend::Sim => Ok((world.rig(), None)),
         Backend::Emulated => {
             let mut e = EmulatedRig::start(&world, FaultPlan::new(faults))
@@ -446,6 +497,100 @@ pub fn histogram_set(histograms: &[r3dcgi_drivers::Histogram], bins: usize) -> H
     }
 }
 
+/// How `cgls` ends its iteration (`r3dcgi reconstruct --cgls-stop`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CglsStop {
+    /// At the Poisson noise level (discrepancy principle): the method's regularisation, and what
+    /// every run uses.
+    #[default]
+    Discrepancy,
+    /// At convergence: no early stop, no damping, the tightest tolerance. On a full-rank slice
+    /// (more used patterns than modulated cells) this is the exact least-squares solution, which
+    /// an independent solver can be compared with (`bench/peers/reference.py`). It amplifies the
+    /// noise, so it is for checks, not for images.
+    Converged,
+}
+
+impl CglsStop {
+    /// Name as used on the command line and in JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CglsStop::Discrepancy => "discrepancy",
+            CglsStop::Converged => "converged",
+        }
+    }
+}
+
+/// Relative normal-equation residual a converged solve iterates to. With the unit column scaling
+/// the centred Bernoulli matrices at two patterns per cell have condition numbers around 6, so
+/// this bounds the relative error of the solution near 1e-11, well inside the peer check's 1e-9,
+/// while staying above the rounding level the recurrences can reach.
+pub const CONVERGED_TOLERANCE: f64 = 1e-13;
+
+/// [`CglsOptions`] that run CGLS on a slice with `cells` cells to convergence.
+pub fn converged_cgls_options(cells: usize) -> CglsOptions {
+    CglsOptions {
+        // In exact arithmetic CGLS ends within `cells` steps; rounding can ask for a few times
+        // more, and the cap keeps a solve that never reaches the tolerance bounded.
+        max_iterations: cells.saturating_mul(4).max(100),
+        damping: 0.0,
+        discrepancy: None,
+        tolerance: CONVERGED_TOLERANCE,
+        // On a full-rank problem the solution does not depend on the scaling, and unit columns
+        // give the best-conditioned iteration (and, rank-deficient, the minimum-norm solution
+        // in unit-column coordinates, as an SVD-based solver on the same columns finds).
+        scaling: ColumnScaling::Unit,
+    }
+}
+
+/// [`reconstruct`], except that with method `cgls` and [`CglsStop::Converged`] every slice that
+/// carries an image is solved to convergence ([`converged_cgls_options`]).
+pub fn reconstruct_with_stop(
+    settings: &ReconSettings<'_>,
+    cgls_stop: CglsStop,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+) -> Vec<SliceResult> {
+    let plan = plan_frame(settings, histograms);
+    reconstruct_planned_with_stop(settings, cgls_stop, &plan, patterns, histograms)
+}
+
+/// [`reconstruct_with_stop`] on the slices, flat fields and scales of `plan`.
+pub fn reconstruct_planned_with_stop(
+    settings: &ReconSettings<'_>,
+    cgls_stop: CglsStop,
+    plan: &FramePlan,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+) -> Vec<SliceResult> {
+    if settings.method != Method::Cgls || cgls_stop == CglsStop::Discrepancy {
+        return reconstruct_planned(settings, plan, patterns, histograms);
+    }
+    // The reasons a slice is empty come before, and do not depend on, the estimator; `gi`
+    // finds them at the cost of one correlation instead of an early-stopped solve that would be
+    // thrown away.
+    let gi = ReconSettings {
+        method: Method::Gi,
+        ..settings.clone()
+    };
+    let mut results = reconstruct_planned(&gi, plan, patterns, histograms);
+    let options = converged_cgls_options(patterns.cells());
+    // One result per planned slice, in the plan's order.
+    for (r, slice) in results.iter_mut().zip(&plan.slices) {
+        if r.empty_reason.is_some() {
+            continue;
+        }
+        let (used, bucket) = slice_buckets(settings, histograms, patterns.len(), &slice.window);
+        let problem = CellProblem::new(patterns, &used, &bucket, &slice.flat, slice.scale);
+        let solution = cgls(&problem, &options);
+        // The problem has one column per cell of `patterns`, as the result has.
+        r.cells = solution.cells;
+        r.solver = Some(solution.diagnostics);
+    }
+    results
+}
+
 /// Writes the raw data, the reconstruction and `summary.json` of an acquisition into `dir`.
 pub fn write_results(
     dir: &Path,
@@ -465,6 +610,7 @@ pub fn write_results(
         &outcome.patterns,
         &histograms,
         spec.method,
+        CglsStop::Discrepancy,
     )?;
     let summary = Summary {
         status: outcome.status,
@@ -476,6 +622,7 @@ pub fn write_results(
         sampling_ratio: spec.sampling_ratio,
         seed: spec.seed,
         method: spec.method,
+        cgls_stop: (spec.method == Method::Cgls).then_some(CglsStop::Discrepancy),
         bin_width_s: spec.bins.bin_width_s,
         slices,
         timings: Timings {
@@ -525,53 +672,51 @@ pub fn reconstruct_folder(
     method: Option<Method>,
     out: Option<&Path>,
 ) -> Result<Summary> {
+    reconstruct_folder_with(dir, method, CglsStop::Discrepancy, out)
+}
+
+/// [`reconstruct_folder`] with the way `cgls` stops chosen; [`CglsStop::Converged`] is refused
+/// for any other method.
+pub fn reconstruct_folder_with(
+    dir: &Path,
+    method: Option<Method>,
+    cgls_stop: CglsStop,
+    out: Option<&Path>,
+) -> Result<Summary> {
     let t_start = Instant::now();
-    let spec_path = dir.join("spec.json");
-    let text = std::fs::read_to_string(&spec_path).map_err(|e| match e.kind() {
-        // A wrong path is the user's to fix, not a failing disk.
-        std::io::ErrorKind::NotFound => Error::RunFolder {
-            path: spec_path.display().to_string(),
-            message: "not found: a run folder holds spec.json, patterns.npy and histograms.npy"
-                .into(),
-        },
-        _ => Error::io(&spec_path, e),
-    })?;
-    let spec: RunSpec = serde_json::from_str(&text).map_err(|e| Error::RunFolder {
-        path: spec_path.display().to_string(),
-        message: e.to_string(),
-    })?;
-    let scene = match &spec.scene {
-        Some(value) => Scene::from_json_str(&value.to_string(), dir, &spec.scene_name)?,
-        // No scene: the default instrument for the flat field, no targets, so no truth.
-        None => Scene {
-            name: spec.scene_name.clone(),
-            targets: Vec::new(),
-            laser: Default::default(),
-            receiver: Default::default(),
-            detector: Default::default(),
-        },
-    };
-    if spec.image_size < 8 || spec.image_size > 1024 {
-        return Err(Error::RunFolder {
-            path: spec_path.display().to_string(),
-            message: format!("image_size must be in 8..=1024, got {}", spec.image_size),
-        });
+    let RunFolder {
+        spec,
+        layout,
+        scene,
+        patterns,
+        histograms,
+    } = read_folder(dir)?;
+    let method = method.unwrap_or(spec.method);
+    if cgls_stop == CglsStop::Converged && method != Method::Cgls {
+        return Err(Error::invalid(
+            "cgls-stop",
+            format!(
+                "`converged` applies to method cgls only; this reconstruction uses `{}`",
+                method.as_str()
+            ),
+        ));
     }
-    spec.bins.validate().map_err(|e| Error::RunFolder {
-        path: spec_path.display().to_string(),
-        message: e.to_string(),
-    })?;
-    let layout = spec.layout.build()?;
-    let (patterns, histograms) = read_raw(dir, layout.len(), spec.bins.bins as usize)?;
     let out = out.unwrap_or(dir);
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     if out != dir {
         write_json(&out.join("spec.json"), &spec)?;
         write_raw(out, &patterns, &histograms)?;
     }
-    let method = method.unwrap_or(spec.method);
-    let (slices, reconstruct_s) =
-        reconstruct_and_write(out, &spec, &layout, &scene, &patterns, &histograms, method)?;
+    let (slices, reconstruct_s) = reconstruct_and_write(
+        out,
+        &spec,
+        &layout,
+        &scene,
+        &patterns,
+        &histograms,
+        method,
+        cgls_stop,
+    )?;
     // Status, error and safety belong to the acquisition; keep what the original summary said.
     let old: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
         .ok()
@@ -601,6 +746,7 @@ pub fn reconstruct_folder(
         sampling_ratio: spec.sampling_ratio,
         seed: spec.seed,
         method,
+        cgls_stop: (method == Method::Cgls).then_some(cgls_stop),
         bin_width_s: spec.bins.bin_width_s,
         slices,
         timings: Timings {
@@ -672,6 +818,7 @@ fn reconstruct_and_write(
     patterns: &PatternSet,
     histograms: &HistogramSet,
     method: Method,
+    cgls_stop: CglsStop,
 ) -> Result<(Vec<SliceSummary>, f64)> {
     let settings = ReconSettings {
         layout,
@@ -683,18 +830,22 @@ fn reconstruct_and_write(
         max_slices: MAX_SLICES,
     };
     let t = Instant::now();
-    let results = reconstruct(&settings, patterns, histograms);
+    let plan = plan_frame(&settings, histograms);
+    let results = reconstruct_planned_with_stop(&settings, cgls_stop, &plan, patterns, histograms);
     let reconstruct_s = t.elapsed().as_secs_f64();
     let n = spec.image_size;
     let cover = layout.pixel_cover(n, 4);
     let mut summaries = Vec::with_capacity(results.len());
     let mut images = Vec::with_capacity(results.len());
-    for (k, r) in results.iter().enumerate() {
+    for (k, (r, planned)) in results.iter().zip(&plan.slices).enumerate() {
         let distance = matching_distance(scene, r.window.depth_m);
         let truth = truth_cells(layout, scene, distance);
         let image = cover.resample(&r.cells);
         write_f32(&out.join(format!("slice_{k}.npy")), &image, n, n)?;
         write_f64(&out.join(format!("cells_{k}.npy")), &r.cells)?;
+        // What the slice's estimate was divided by, so an independent implementation can check
+        // the estimate without re-deriving the instrument's physics.
+        write_f64(&out.join(format!("flat_{k}.npy")), &planned.flat)?;
         write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
         if let Some((p, q)) = layout.rings_sectors() {
             let lp = &r.cells[layout.fovea_cells()..];
@@ -708,7 +859,11 @@ fn reconstruct_and_write(
         render::write_grey(&out.join(format!("slice_{k}.png")), &image, n)?;
         let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
         write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
-        summaries.push(slice_summary(k, r, &truth, distance, spec.bins));
+        let facts = SliceFacts {
+            scale: planned.scale,
+            saturation_counts: scene.detector.saturation_counts_per_bin,
+        };
+        summaries.push(slice_summary(k, r, &truth, distance, spec.bins, facts));
         images.push((r.empty_reason.is_none(), r.window.depth_m, image));
     }
     let depth = depth_map(&images, n);
@@ -833,12 +988,20 @@ fn read_chunk_file(dir: &Path) -> Result<(PatternSet, HistogramSet)> {
     ))
 }
 
+/// What a slice summary records beyond the [`SliceResult`].
+#[derive(Debug, Clone, Copy)]
+struct SliceFacts {
+    scale: f64,
+    saturation_counts: u32,
+}
+
 fn slice_summary(
     k: usize,
     r: &SliceResult,
     truth: &[f64],
     distance: Option<f64>,
     bins: BinSettings,
+    facts: SliceFacts,
 ) -> SliceSummary {
     let empty = r.empty_reason.is_some();
     // Without a matching target there is no truth to compare with: metrics stay null.
@@ -866,6 +1029,12 @@ fn slice_summary(
         window_ns: [a * 1e9, b * 1e9],
         patterns_used: r.patterns_used,
         patterns_saturated: r.patterns_saturated,
+        first_bin: r.window.first_bin,
+        end_bin: r.window.end_bin,
+        floor_per_bin: r.window.floor_per_bin,
+        scale: facts.scale,
+        saturation_counts: facts.saturation_counts,
+        solver: r.solver.clone(),
     }
 }
 
@@ -1016,4 +1185,68 @@ pub fn read_raw(dir: &Path, cells: usize, bins: usize) -> Result<(PatternSet, Hi
         saturated,
     };
     Ok((patterns, histograms))
+}
+
+/// A run folder read and checked: its spec, the layout and scene (or instrument) it names, and
+/// the raw data.
+#[derive(Debug)]
+pub struct RunFolder {
+    /// `spec.json`.
+    pub spec: RunSpec,
+    /// The layout built from the spec.
+    pub layout: Layout,
+    /// The spec's scene, or the default instrument without targets when it has none.
+    pub scene: Scene,
+    /// `patterns.npy`.
+    pub patterns: PatternSet,
+    /// `histograms.npy` with the flags of `saturated.npy`.
+    pub histograms: HistogramSet,
+}
+
+/// Reads `spec.json`, `patterns.npy`, `histograms.npy` and `saturated.npy` of run folder `dir`.
+pub fn read_folder(dir: &Path) -> Result<RunFolder> {
+    let spec_path = dir.join("spec.json");
+    let text = std::fs::read_to_string(&spec_path).map_err(|e| match e.kind() {
+        // A wrong path is the user's to fix, not a failing disk.
+        std::io::ErrorKind::NotFound => Error::RunFolder {
+            path: spec_path.display().to_string(),
+            message: "not found: a run folder holds spec.json, patterns.npy and histograms.npy"
+                .into(),
+        },
+        _ => Error::io(&spec_path, e),
+    })?;
+    let spec: RunSpec = serde_json::from_str(&text).map_err(|e| Error::RunFolder {
+        path: spec_path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let scene = match &spec.scene {
+        Some(value) => Scene::from_json_str(&value.to_string(), dir, &spec.scene_name)?,
+        // No scene: the default instrument for the flat field, no targets, so no truth.
+        None => Scene {
+            name: spec.scene_name.clone(),
+            targets: Vec::new(),
+            laser: Default::default(),
+            receiver: Default::default(),
+            detector: Default::default(),
+        },
+    };
+    if spec.image_size < 8 || spec.image_size > 1024 {
+        return Err(Error::RunFolder {
+            path: spec_path.display().to_string(),
+            message: format!("image_size must be in 8..=1024, got {}", spec.image_size),
+        });
+    }
+    spec.bins.validate().map_err(|e| Error::RunFolder {
+        path: spec_path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let layout = spec.layout.build()?;
+    let (patterns, histograms) = read_raw(dir, layout.len(), spec.bins.bins as usize)?;
+    Ok(RunFolder {
+        spec,
+        layout,
+        scene,
+        patterns,
+        histograms,
+    })
 }

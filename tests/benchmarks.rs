@@ -74,7 +74,11 @@ async fn throughput_reports_every_documented_key() {
     assert_eq!(report.upload.bytes_per_frame, 97_792.0);
     // TV is the accurate method on this slice; the least-squares answers are not worse than GI.
     let snr = |k: &str| report.solver[k].snr_db.expect("truth");
-    assert!(snr("tv_64x64") > snr("gi_64x64") + 5.0, "{:?}", report.solver);
+    assert!(
+        snr("tv_64x64") > snr("gi_64x64") + 5.0,
+        "{:?}",
+        report.solver
+    );
     assert!(snr("cgls_64x64") >= snr("gi_64x64"), "{:?}", report.solver);
 }
 
@@ -97,7 +101,10 @@ async fn speed_error_rows_have_the_documented_fields() {
         assert_eq!(row["layout"], "retina_8x40");
         assert_eq!(row["sampling_ratio"], 0.5);
         for key in ["seconds", "snr_db", "psnr_db", "rmse"] {
-            assert!(row[key].as_f64().is_some_and(f64::is_finite), "{key}: {row}");
+            assert!(
+                row[key].as_f64().is_some_and(f64::is_finite),
+                "{key}: {row}"
+            );
         }
     }
     let methods: Vec<&str> = rows.iter().map(|r| r.method.as_str()).collect();
@@ -105,7 +112,10 @@ async fn speed_error_rows_have_the_documented_fields() {
     let csv = se::to_csv(&rows);
     assert_eq!(csv.lines().count(), rows.len() + 1, "{csv}");
     let md = se::to_markdown(&rows, "test machine");
-    assert!(md.contains("test machine") && md.contains("retina_8x40"), "{md}");
+    assert!(
+        md.contains("test machine") && md.contains("retina_8x40"),
+        "{md}"
+    );
     let dir = tempfile::tempdir().expect("tempdir");
     let png = dir.path().join("speed_error.png");
     se::plot(&rows, &png).expect("plot");

@@ -16,6 +16,79 @@ use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
+/// Name of the [`Setting`] a simulated DMD that holds a pattern sequence describes it under; its
+/// value is the sequence's key (see [`PatternSequence`]).
+pub const PATTERN_SEQUENCE_SETTING: &str = "pattern_sequence";
+
+/// Writes pattern `m`'s cells, bit-packed (bit `c % 64` of word `c / 64`), into the slice given.
+pub type PatternGenerator = Arc<dyn Fn(u64, &mut [u64]) + Send + Sync>;
+
+/// A run's pattern sequence held by the simulated DMD itself, as a DLP controller holds a
+/// pre-stored sequence: each mirror reset shows the next pattern, and parking rewinds to the
+/// first. The engine then need not draw and upload a 1024 x 768 frame per pattern only for the
+/// simulation to read the cells back out of it.
+///
+/// The key names the sequence (family, seed, cells); an engine uses the sequence only when the
+/// key the DMD describes is the one its own plan would produce, and uploads frames otherwise.
+#[derive(Clone)]
+pub struct PatternSequence {
+    key: String,
+    cells: usize,
+    generate: PatternGenerator,
+}
+
+impl std::fmt::Debug for PatternSequence {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PatternSequence")
+            .field("key", &self.key)
+            .field("cells", &self.cells)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PatternSequence {
+    /// A sequence named `key` over `cells` cells, pattern `m` written by `generate`.
+    pub fn new(key: impl Into<String>, cells: usize, generate: PatternGenerator) -> Self {
+        Self {
+            key: key.into(),
+            cells,
+            generate,
+        }
+    }
+
+    /// The name the DMD describes the sequence under.
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Cells per pattern.
+    pub fn cells(&self) -> usize {
+        self.cells
+    }
+}
+
+/// Errors of setting up a simulated world.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WorldError {
+    /// A pattern sequence whose patterns do not cover the cells the physics was built for.
+    #[error("the pattern sequence has {sequence} cells, the forward model {model}")]
+    SequenceCells {
+        /// Cells of the sequence.
+        sequence: usize,
+        /// Cells of the forward model.
+        model: usize,
+    },
+}
+
+impl WorldError {
+    /// Machine-readable class.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            WorldError::SequenceCells { .. } => "sequence-cells",
+        }
+    }
+}
+
 /// Whether simulated devices take the time real ones take.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -46,13 +119,22 @@ struct World {
     acquiring: Option<Acquisition>,
     noise_seed: u64,
     pulses_emitted: u64,
+    sequence: Option<PatternSequence>,
+    /// The sequence pattern the next mirror reset shows.
+    cursor: u64,
+    /// A frame was uploaded since the last park: mirror resets show it, not the sequence.
+    frame_mode: bool,
+    /// Reused for the sequence's patterns, so a reset allocates nothing.
+    bits: Vec<u64>,
+    /// The counts buffer of the last acquisition read, reused by the next one.
+    spare_counts: Vec<u64>,
 }
 
 #[derive(Debug)]
 struct Acquisition {
     pattern: u64,
+    /// Unclipped sums of the bursts; the limit applies when the histogram is read.
     counts: Vec<u64>,
-    saturated: bool,
 }
 
 /// The shared world of one simulated rig.
@@ -78,6 +160,11 @@ impl SimWorld {
                 acquiring: None,
                 noise_seed,
                 pulses_emitted: 0,
+                sequence: None,
+                cursor: 0,
+                frame_mode: false,
+                bits: Vec::new(),
+                spare_counts: Vec::new(),
             })),
             timing,
             faults: crate::faults::FaultPlan::none(),
@@ -90,6 +177,25 @@ impl SimWorld {
     pub fn with_faults(mut self, faults: crate::faults::FaultPlan) -> Self {
         self.faults = faults;
         self
+    }
+
+    /// The same world with the run's pattern sequence stored in its simulated DMD (see
+    /// [`PatternSequence`]); refused when the sequence's cells are not the model's.
+    pub fn with_pattern_sequence(self, sequence: PatternSequence) -> Result<Self, WorldError> {
+        {
+            let mut w = self.lock();
+            let model = w.model.cell_count();
+            if sequence.cells != model {
+                return Err(WorldError::SequenceCells {
+                    sequence: sequence.cells,
+                    model,
+                });
+            }
+            w.bits = vec![0; model.div_ceil(64)];
+            w.sequence = Some(sequence);
+            w.cursor = 0;
+        }
+        Ok(self)
     }
 
     fn lock(&self) -> MutexGuard<'_, World> {
@@ -141,33 +247,50 @@ impl SimWorld {
         w.parked = false;
     }
 
-    /// The mirrors are parked: no light is steered onto the scene.
+    /// The mirrors are parked: no light is steered onto the scene. A stored pattern sequence
+    /// rewinds to its first pattern.
     pub fn mirrors_park(&self) {
         let mut w = self.lock();
         w.parked = true;
         w.shown = None;
+        w.cursor = 0;
+        w.frame_mode = false;
+    }
+
+    /// A mirror reset of the simulated DMD: the next pattern of the stored sequence, unless a
+    /// frame was uploaded since the last park.
+    fn dmd_reset(&self) -> Result<(), DmdError> {
+        let mut guard = self.lock();
+        let w = &mut *guard;
+        let ill = match (&w.sequence, w.frame_mode) {
+            (Some(seq), false) => {
+                (seq.generate)(w.cursor, &mut w.bits);
+                w.cursor += 1;
+                w.model.illuminate_cells(&w.bits)
+            }
+            _ => {
+                let frame = w.loaded.as_ref().ok_or(DmdError::NothingLoaded)?;
+                w.model.illuminate_frame(frame)
+            }
+        };
+        w.shown = Some(ill);
+        w.parked = false;
+        Ok(())
     }
 
     /// The laser emits `pulses` pulses now. Only a pulser whose outputs are enabled calls this;
     /// the returns land in the open detector acquisition, if any.
     pub fn laser_emit(&self, pulses: u32) {
-        let mut w = self.lock();
+        let mut guard = self.lock();
+        let w = &mut *guard;
         w.pulses_emitted += u64::from(pulses);
-        let seed = w.noise_seed;
-        if let (Some(ill), Some(pattern)) =
-            (w.shown.clone(), w.acquiring.as_ref().map(|a| a.pattern))
-        {
+        if let (Some(ill), Some(a)) = (&w.shown, w.acquiring.as_mut()) {
             // Noise of pattern m comes from stream m alone, so every backend that fires the same
             // pulses at the same mirrors records the same counts.
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(pattern);
-            let (counts, saturated) = w.model.sample_histogram(&ill, pulses, &mut rng);
-            if let Some(a) = w.acquiring.as_mut() {
-                for (dst, c) in a.counts.iter_mut().zip(counts) {
-                    *dst += u64::from(c);
-                }
-                a.saturated |= saturated;
-            }
+            let mut rng = ChaCha8Rng::seed_from_u64(w.noise_seed);
+            rng.set_stream(a.pattern);
+            w.model
+                .sample_histogram_into(ill, pulses, &mut rng, &mut a.counts);
         }
     }
 
@@ -175,11 +298,10 @@ impl SimWorld {
     pub fn detector_begin(&self, pattern: u64) {
         let mut w = self.lock();
         let n = w.model.bins().bins as usize;
-        w.acquiring = Some(Acquisition {
-            pattern,
-            counts: vec![0; n],
-            saturated: false,
-        });
+        let mut counts = std::mem::take(&mut w.spare_counts);
+        counts.clear();
+        counts.resize(n, 0);
+        w.acquiring = Some(Acquisition { pattern, counts });
     }
 
     /// The detector closes pattern `pattern` and returns its histogram, clipped at the
@@ -189,19 +311,8 @@ impl SimWorld {
         let cap = w.model.scene().detector.saturation_counts_per_bin;
         match w.acquiring.take() {
             Some(a) if a.pattern == pattern => {
-                let mut saturated = a.saturated;
-                let counts = a
-                    .counts
-                    .into_iter()
-                    .map(|c| {
-                        if c >= u64::from(cap) {
-                            saturated = true;
-                            cap
-                        } else {
-                            c as u32
-                        }
-                    })
-                    .collect();
+                let (counts, saturated) = crate::physics::clip_at_saturation(&a.counts, cap);
+                w.spare_counts = a.counts;
                 Some(Histogram {
                     pattern,
                     counts,
@@ -232,34 +343,33 @@ pub struct SimDmd {
 impl Dmd for SimDmd {
     fn describe(&self) -> DeviceInfo {
         let w = self.world.lock();
+        let mut settings = vec![
+            Setting::plain("parked", w.parked),
+            Setting::plain("frame_loaded", w.loaded.is_some()),
+        ];
+        if let Some(seq) = &w.sequence {
+            settings.push(Setting::plain(PATTERN_SEQUENCE_SETTING, seq.key.as_str()));
+        }
         DeviceInfo {
             role: DeviceRole::Dmd,
             backend: "sim".into(),
             model: "simulated DLP7000 (1024 x 768, 13.68 um)".into(),
             identity: "sim-dmd-0".into(),
-            settings: vec![
-                Setting::plain("parked", w.parked),
-                Setting::plain("frame_loaded", w.loaded.is_some()),
-            ],
+            settings,
         }
     }
 
     async fn load_frame(&mut self, frame: &DmdFrame) -> Result<(), DmdError> {
         self.world.pause(REALISTIC_FRAME_UPLOAD).await;
-        self.world.lock().loaded = Some(frame.clone());
+        let mut w = self.world.lock();
+        w.loaded = Some(frame.clone());
+        w.frame_mode = true;
         Ok(())
     }
 
     async fn show_loaded(&mut self) -> Result<(), DmdError> {
         self.world.pause(REALISTIC_MIRROR_RESET).await;
-        let frame = self
-            .world
-            .lock()
-            .loaded
-            .clone()
-            .ok_or(DmdError::NothingLoaded)?;
-        self.world.mirrors_show(&frame);
-        Ok(())
+        self.world.dmd_reset()
     }
 
     async fn park(&mut self) -> Result<(), DmdError> {
@@ -530,6 +640,116 @@ mod tests {
             rig.detector.end_pattern(8).await,
             Err(DetectorError::NotAcquiring { pattern: 8 })
         ));
+    }
+
+    /// Pattern m of the test sequence: cell 0 lit on even m, cell 1 on every third.
+    fn test_sequence(cells: usize) -> PatternSequence {
+        PatternSequence::new(
+            "test/seed 0",
+            cells,
+            Arc::new(|m: u64, out: &mut [u64]| {
+                out.fill(0);
+                if m.is_multiple_of(2) {
+                    out[0] |= 1;
+                }
+                if m.is_multiple_of(3) {
+                    out[0] |= 2;
+                }
+            }),
+        )
+    }
+
+    #[tokio::test]
+    async fn a_stored_sequence_shows_what_its_frames_would() {
+        let (world, cells) = world();
+        assert_eq!(
+            world
+                .clone()
+                .with_pattern_sequence(test_sequence(3))
+                .expect_err("three cells for a two-cell model")
+                .kind(),
+            "sequence-cells"
+        );
+        let world = world
+            .with_pattern_sequence(test_sequence(2))
+            .expect("sequence");
+        let mut rig = world.rig();
+        let key = rig
+            .dmd
+            .describe()
+            .settings
+            .into_iter()
+            .find(|s| s.name == PATTERN_SEQUENCE_SETTING)
+            .map(|s| s.value);
+        assert_eq!(key, Some(serde_json::json!("test/seed 0")));
+        let frame_of = |m: u64| {
+            let mut bits = [0u64];
+            (test_sequence(2).generate)(m, &mut bits);
+            let mut f = DmdFrame::dark();
+            for (c, set) in cells.iter().enumerate() {
+                if bits[0] >> c & 1 == 1 {
+                    f.light_set(set);
+                }
+            }
+            f
+        };
+        let shown = |w: &SimWorld| w.lock().shown.clone();
+        // Two passes: parking rewinds to the first pattern.
+        for _ in 0..2 {
+            for m in 0..6u64 {
+                rig.dmd.show_loaded().await.expect("show");
+                let want = world.lock().model.illuminate_frame(&frame_of(m));
+                assert_eq!(shown(&world), Some(want), "pattern {m}");
+            }
+            rig.dmd.park().await.expect("park");
+            assert!(world.is_parked());
+        }
+        // An uploaded frame wins over the sequence until the next park.
+        rig.dmd.load_frame(&frame_of(1)).await.expect("load");
+        for _ in 0..2 {
+            rig.dmd.show_loaded().await.expect("show");
+            let want = world.lock().model.illuminate_frame(&frame_of(1));
+            assert_eq!(shown(&world), Some(want));
+        }
+        rig.dmd.park().await.expect("park");
+        rig.dmd.show_loaded().await.expect("show");
+        let want = world.lock().model.illuminate_frame(&frame_of(0));
+        assert_eq!(shown(&world), Some(want));
+        // Without a sequence, nothing to show is still an error.
+        let (plain, _) = super::tests::world();
+        assert!(matches!(
+            plain.rig().dmd.show_loaded().await,
+            Err(DmdError::NothingLoaded)
+        ));
+    }
+
+    #[tokio::test]
+    async fn a_histogram_clips_when_read() {
+        let mut scene = Scene::builtin("pentagram").expect("scene");
+        scene.detector.saturation_counts_per_bin = 3;
+        let (_, cells) = world();
+        let bins = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let model =
+            ForwardModel::new(&scene, Projection::fit_field(25.0), &cells, bins).expect("model");
+        let world = SimWorld::new(model, 7, SimTiming::Fast);
+        let mut frame = DmdFrame::dark();
+        frame.light_set(&cells[0]);
+        world.mirrors_show(&frame);
+        world.detector_begin(4);
+        world.laser_emit(100);
+        let h = world.detector_end(4).expect("histogram");
+        assert!(h.saturated);
+        assert_eq!(h.counts.iter().copied().max(), Some(3));
+        assert_eq!(h.counts.len(), 1024);
+        // The buffer is reused: the next pattern starts from zero.
+        world.mirrors_park();
+        world.detector_begin(5);
+        let dark = world.detector_end(5).expect("histogram");
+        assert!(dark.counts.iter().all(|&c| c == 0) && !dark.saturated);
     }
 
     #[tokio::test]

@@ -4,8 +4,9 @@
 //! "Model only what a scene needs": everything that depends on the scene and the layout alone is
 //! computed once in [`ForwardModel::new`] — per target, the detected photons per pulse of every
 //! cell that sees it, and the fraction of the pulse that falls into each time bin it can reach.
-//! One pattern then costs a sparse sum over the lit cells that see a target plus the bins a return
-//! can land in; empty bins receive only background, drawn as a total and scattered.
+//! One pattern then costs a sparse sum over the lit cells that see a target plus one draw per
+//! detected count: each target's counts and the background are drawn as Poisson totals and
+//! scattered over their bins, so bins no return reaches cost nothing unless background lands there.
 
 use crate::scene::{Scene, Target};
 use r3dcgi_drivers::{BinSettings, DmdFrame, MirrorSet, Projection, DMD_COLS, DMD_ROWS};
@@ -136,6 +137,11 @@ struct TargetResponse {
     /// First bin the return reaches and the fraction of the pulse in each bin from there.
     first_bin: usize,
     profile: Vec<f64>,
+    /// Sum of `profile`: the fraction of the pulse modelled.
+    profile_sum: f64,
+    /// Draws a bin of the profile (an index into `profile`) with probability proportional to
+    /// its fraction.
+    split: AliasTable,
     /// Detected photons per pulse per lit mirror, for mirrors outside the hinted cells.
     loose_mirrors: Vec<(u16, u16, f64)>,
 }
@@ -198,16 +204,19 @@ impl ForwardModel {
             let first = ((lo - bins.offset_s) / bins.bin_width_s).floor().max(0.0) as usize;
             let last = (((hi - bins.offset_s) / bins.bin_width_s).ceil().max(0.0) as usize)
                 .min(bins.bins as usize);
-            let profile = (first..last.max(first + 1).min(bins.bins as usize))
+            let profile: Vec<f64> = (first..last.max(first + 1).min(bins.bins as usize))
                 .map(|b| {
                     let a = bins.offset_s + b as f64 * bins.bin_width_s;
                     gaussian_fraction(t0, sigma, a, a + bins.bin_width_s)
                 })
                 .collect();
+            let profile_sum = profile.iter().sum();
             targets.push(TargetResponse {
                 cells: Vec::new(),
                 first_bin: first,
+                split: AliasTable::new(&profile),
                 profile,
+                profile_sum,
                 loose_mirrors: Vec::new(),
             });
         }
@@ -271,6 +280,11 @@ impl ForwardModel {
     /// The scene the model was built for.
     pub fn scene(&self) -> &Scene {
         &self.scene
+    }
+
+    /// Cells of the layout the model was built for.
+    pub fn cell_count(&self) -> usize {
+        self.cells.len()
     }
 
     /// Cells that see target `t` and their detected photons per pulse when lit.
@@ -358,8 +372,8 @@ impl ForwardModel {
         mean
     }
 
-    /// Draws one pattern's histogram for `pulses` pulses: Poisson counts in the bins a return can
-    /// reach, background scattered over the rest, then the saturation limit. Returns the counts
+    /// Draws one pattern's histogram for `pulses` pulses: Poisson counts in every bin with the
+    /// mean of [`ForwardModel::mean_histogram`], then the saturation limit. Returns the counts
     /// and whether any bin saturated.
     pub fn sample_histogram<R: Rng + ?Sized>(
         &self,
@@ -367,75 +381,126 @@ impl ForwardModel {
         pulses: u32,
         rng: &mut R,
     ) -> (Vec<u32>, bool) {
+        let mut acc = vec![0u64; self.bins.bins as usize];
+        self.sample_histogram_into(ill, pulses, rng, &mut acc);
+        clip_at_saturation(&acc, self.saturation)
+    }
+
+    /// Draws the counts of one burst of `pulses` pulses and adds them, unclipped, to `acc` (one
+    /// entry per bin; a shorter `acc` drops the rest). Clipping the sum of a pattern's bursts at
+    /// the saturation limit gives the same histogram as clipping each burst first.
+    ///
+    /// Every bin's count is Poisson with the mean of [`ForwardModel::mean_histogram`]; it is the
+    /// sum of independent Poisson counts, one per target and one of background. Each of those
+    /// is drawn as a total that is then scattered over its bins with fixed probabilities (the
+    /// return profile, or uniform for background): a Poisson total split multinomially is
+    /// exactly independent Poisson counts per bin, and its cost follows the counts, not the
+    /// bins, so empty bins and the profiles' far tails cost nothing. A target whose return
+    /// holds many counts per bin is drawn bin by bin instead, which is then cheaper.
+    pub fn sample_histogram_into<R: Rng + ?Sized>(
+        &self,
+        ill: &Illumination,
+        pulses: u32,
+        rng: &mut R,
+        acc: &mut [u64],
+    ) {
         let k = f64::from(pulses);
-        let nbins = self.bins.bins as usize;
-        let mut counts = vec![0u64; nbins];
-        let bg = self.background_per_bin * k;
-        // Signal bins: the sum of independent Poisson processes is Poisson with the summed mean.
-        let mut mean_occ = vec![bg; self.occupied.len()];
+        let nbins = (self.bins.bins as usize).min(acc.len());
         for (t, s) in self.targets.iter().zip(&ill.per_target) {
-            if *s <= 0.0 {
+            let ks = k * s;
+            if ks.is_nan() || ks <= 0.0 || t.profile_sum <= 0.0 {
                 continue;
             }
-            for (i, p) in t.profile.iter().enumerate() {
-                let b = t.first_bin + i;
-                if let Ok(j) = self.occupied.binary_search(&b) {
-                    mean_occ[j] += k * s * p;
-                }
-            }
-        }
-        for (&b, &m) in self.occupied.iter().zip(&mean_occ) {
-            counts[b] = poisson(m, rng);
-        }
-        // Background in the empty bins: drawn as one total, then scattered, so its cost follows
-        // the counts, not the bins; with heavy background drawing per bin is cheaper.
-        let empty = nbins - self.occupied.len();
-        if bg > 0.0 && empty > 0 {
-            let total_mean = bg * empty as f64;
-            if total_mean < empty as f64 {
-                let total = poisson(total_mean, rng);
-                for _ in 0..total {
-                    let mut idx = rng.random_range(0..empty);
-                    // Map the idx-th empty bin to its bin number by skipping occupied bins.
-                    for &b in &self.occupied {
-                        if b <= idx {
-                            idx += 1;
-                        } else {
-                            break;
-                        }
-                    }
-                    counts[idx] += 1;
+            let total_mean = ks * t.profile_sum;
+            let bins = acc.get_mut(t.first_bin..).unwrap_or_default();
+            if total_mean > BIN_BY_BIN_COUNTS_PER_BIN * t.profile.len() as f64 {
+                for (dst, p) in bins.iter_mut().zip(&t.profile) {
+                    *dst += poisson(ks * p, rng);
                 }
             } else {
-                let mut occ = self.occupied.iter().peekable();
-                for (b, c) in counts.iter_mut().enumerate() {
-                    if occ.peek() == Some(&&b) {
-                        occ.next();
-                        continue;
+                for _ in 0..poisson(total_mean, rng) {
+                    if let Some(dst) = bins.get_mut(t.split.draw(rng)) {
+                        *dst += 1;
                     }
-                    *c = poisson(bg, rng);
                 }
             }
         }
-        let cap = u64::from(self.saturation);
-        let mut saturated = false;
-        let out = counts
-            .into_iter()
-            .map(|c| {
-                if c >= cap {
-                    saturated = true;
-                    self.saturation
-                } else {
-                    c as u32
+        let bg = self.background_per_bin * k;
+        if bg > 0.0 && nbins > 0 {
+            if bg >= BIN_BY_BIN_COUNTS_PER_BIN {
+                for dst in &mut acc[..nbins] {
+                    *dst += poisson(bg, rng);
                 }
-            })
-            .collect();
-        (out, saturated)
+            } else {
+                for _ in 0..poisson(bg * nbins as f64, rng) {
+                    acc[rng.random_range(0..nbins)] += 1;
+                }
+            }
+        }
     }
 
     /// Bins a return can reach (ascending).
     pub fn occupied_bins(&self) -> &[usize] {
         &self.occupied
+    }
+}
+
+/// Mean counts per bin above which a return is drawn bin by bin rather than as a scattered
+/// total: one Poisson draw per bin then costs less than one categorical draw per count.
+const BIN_BY_BIN_COUNTS_PER_BIN: f64 = 4.0;
+
+/// Walker's alias table: draws index `i` with probability `w[i] / sum(w)` in constant time (one
+/// index and one coin per draw), for the fixed shapes a scene's returns have.
+#[derive(Debug, Clone)]
+struct AliasTable {
+    /// Probability of keeping the index drawn.
+    keep: Vec<f64>,
+    /// The index taken otherwise.
+    alias: Vec<u32>,
+}
+
+impl AliasTable {
+    /// The table of non-negative weights `w` (negative and non-finite ones count as 0); an
+    /// all-zero `w` draws uniformly, which callers avoid by not drawing from it.
+    fn new(w: &[f64]) -> Self {
+        let n = w.len();
+        let clean = |x: f64| if x.is_finite() && x > 0.0 { x } else { 0.0 };
+        let sum: f64 = w.iter().map(|&x| clean(x)).sum();
+        let mut keep: Vec<f64> = if sum > 0.0 {
+            w.iter().map(|&x| clean(x) * n as f64 / sum).collect()
+        } else {
+            vec![1.0; n]
+        };
+        let mut alias: Vec<u32> = (0..n as u32).collect();
+        let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&i| keep[i] < 1.0);
+        while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+            small.pop();
+            alias[s] = l as u32;
+            // The large entry gives away what fills the small one up to 1.
+            keep[l] -= 1.0 - keep[s];
+            if keep[l] < 1.0 {
+                large.pop();
+                small.push(l);
+            }
+        }
+        // What is left is 1 up to rounding: always keep it.
+        for i in small.into_iter().chain(large) {
+            keep[i] = 1.0;
+        }
+        Self { keep, alias }
+    }
+
+    /// One index; `usize::MAX` for an empty table.
+    fn draw<R: Rng + ?Sized>(&self, rng: &mut R) -> usize {
+        if self.keep.is_empty() {
+            return usize::MAX;
+        }
+        let i = rng.random_range(0..self.keep.len());
+        if rng.random::<f64>() < self.keep[i] {
+            i
+        } else {
+            self.alias[i] as usize
+        }
     }
 }
 
@@ -501,6 +566,24 @@ fn mirror_weights(
     }
     out.sort_unstable_by_key(|&(r, c, _, _)| (r, c));
     out
+}
+
+/// Counts as the detector reports them: every bin at or above `cap` reads `cap` (the detector's
+/// counter saturates), with whether any did.
+pub fn clip_at_saturation(counts: &[u64], cap: u32) -> (Vec<u32>, bool) {
+    let mut saturated = false;
+    let out = counts
+        .iter()
+        .map(|&c| {
+            if c >= u64::from(cap) {
+                saturated = true;
+                cap
+            } else {
+                c as u32
+            }
+        })
+        .collect();
+    (out, saturated)
 }
 
 #[cfg(test)]
@@ -592,6 +675,148 @@ mod cost_tests {
         let mean = a.mean_histogram(&a.illuminate_cells(&lit), 1);
         let signal: f64 = mean.iter().sum::<f64>() - a.background_per_bin * 1024.0;
         assert!((signal - a.target_cells(0)[0].1).abs() < 1e-6 * signal);
+    }
+
+    fn paper_model(bins: u32) -> ForwardModel {
+        let scene = Scene::builtin("paper").expect("scene");
+        let p = Projection::fit_field(40.0);
+        // Four cells, one on each target of the paper scene.
+        let cells = vec![
+            block(207, 335, 30),
+            block(207, 658, 30),
+            block(530, 335, 30),
+            block(530, 658, 30),
+        ];
+        let settings = BinSettings {
+            bin_width_s: 100e-12,
+            bins,
+            offset_s: 0.0,
+        };
+        ForwardModel::new(&scene, p, &cells, settings).expect("model")
+    }
+
+    #[test]
+    fn sampled_counts_are_poisson_with_the_modelled_means() {
+        use rand::SeedableRng;
+        let model = paper_model(1024);
+        let ill = model.illuminate_cells(&[0b1111]);
+        assert!(ill.per_target.iter().all(|&s| s > 0.0), "{ill:?}");
+        // Both ways of drawing a return: scattered totals (1 pulse) and bin by bin (many).
+        for pulses in [1u32, 400] {
+            let mean = model.mean_histogram(&ill, pulses);
+            let draws = 4000usize;
+            let mut sum = vec![0f64; mean.len()];
+            let mut sum_sq = vec![0f64; mean.len()];
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            let mut acc = vec![0u64; mean.len()];
+            for _ in 0..draws {
+                acc.fill(0);
+                model.sample_histogram_into(&ill, pulses, &mut rng, &mut acc);
+                for ((s, q), &c) in sum.iter_mut().zip(&mut sum_sq).zip(&acc) {
+                    *s += c as f64;
+                    *q += (c as f64).powi(2);
+                }
+            }
+            // Per bin in groups of 8 bins (so each group holds enough counts): the sample mean
+            // within 5 standard errors, and the variance equal to the mean (Poisson) within 10%
+            // where counts are plentiful.
+            for g in (0..mean.len()).step_by(8) {
+                let m: f64 = mean[g..g + 8].iter().sum();
+                let got: f64 = sum[g..g + 8].iter().sum::<f64>() / draws as f64;
+                let se = (m / draws as f64).sqrt();
+                assert!(
+                    (got - m).abs() <= 5.0 * se + 1e-9,
+                    "pulses {pulses}, bins {g}..: mean {got} vs {m}"
+                );
+            }
+            for (b, &m) in mean.iter().enumerate() {
+                if m * draws as f64 > 20_000.0 {
+                    let got = sum[b] / draws as f64;
+                    let var = sum_sq[b] / draws as f64 - got * got;
+                    assert!(
+                        (var / m - 1.0).abs() < 0.1,
+                        "bin {b}: var {var} vs mean {m}"
+                    );
+                }
+            }
+            // The totals are Poisson too.
+            let total_mean: f64 = mean.iter().sum();
+            let got: f64 = sum.iter().sum::<f64>() / draws as f64;
+            assert!((got - total_mean).abs() < 5.0 * (total_mean / draws as f64).sqrt());
+        }
+    }
+
+    #[test]
+    fn background_alone_lands_uniformly() {
+        use rand::SeedableRng;
+        let model = paper_model(1024);
+        let dark = model.illuminate_cells(&[0]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // 2e4 pulses: about 0.2 counts per bin per draw, so the total is scattered.
+        let pulses = 20_000;
+        let per_bin = model.background_per_bin * f64::from(pulses);
+        assert!(per_bin > 0.1 && per_bin < BIN_BY_BIN_COUNTS_PER_BIN);
+        let mut acc = vec![0u64; 1024];
+        let draws = 2000;
+        for _ in 0..draws {
+            model.sample_histogram_into(&dark, pulses, &mut rng, &mut acc);
+        }
+        let expect = per_bin * draws as f64;
+        for &c in &acc {
+            assert!(
+                (c as f64 - expect).abs() < 5.0 * expect.sqrt(),
+                "{c} vs {expect}"
+            );
+        }
+        // A short accumulator takes what fits and nothing panics.
+        let mut short = vec![0u64; 3];
+        model.sample_histogram_into(&dark, pulses, &mut rng, &mut short);
+    }
+
+    #[test]
+    fn the_alias_table_draws_in_proportion() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let w = [0.5, 0.0, 3.0, 1.5, f64::NAN, 1e-3, -2.0];
+        let table = AliasTable::new(&w);
+        let n = 200_000;
+        let mut hits = [0usize; 7];
+        for _ in 0..n {
+            hits[table.draw(&mut rng)] += 1;
+        }
+        let total = 0.5 + 3.0 + 1.5 + 1e-3;
+        for (i, &x) in w.iter().enumerate() {
+            let p = if x.is_finite() && x > 0.0 {
+                x / total
+            } else {
+                0.0
+            };
+            let se = (p * (1.0 - p) / n as f64).sqrt();
+            let got = hits[i] as f64 / n as f64;
+            assert!((got - p).abs() <= 5.0 * se + 1e-12, "{i}: {got} vs {p}");
+        }
+        assert_eq!(AliasTable::new(&[]).draw(&mut rng), usize::MAX);
+        assert!(AliasTable::new(&[0.0, 0.0]).draw(&mut rng) < 2);
+    }
+
+    #[test]
+    fn saturation_clips_and_flags() {
+        use rand::SeedableRng;
+        let mut scene = Scene::builtin("pentagram").expect("scene");
+        scene.detector.saturation_counts_per_bin = 3;
+        let p = Projection::fit_field(25.0);
+        let cells = vec![block(374, 502, 20)];
+        let bins = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let model = ForwardModel::new(&scene, p, &cells, bins).expect("model");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (counts, saturated) =
+            model.sample_histogram(&model.illuminate_cells(&[1]), 100, &mut rng);
+        assert!(saturated);
+        assert_eq!(counts.iter().copied().max(), Some(3));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! test assertions: wall-clock speed depends on the machine.
 
 pub mod daemon;
+pub mod peers;
 pub mod speed_error;
 pub mod throughput;
 

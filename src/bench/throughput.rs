@@ -18,12 +18,13 @@
 
 use crate::acquire::acquire;
 use crate::error::{Error, Result};
-use crate::imaging::kernels::StreamingCorrelator;
+use crate::imaging::kernels::{lit_sums_parallel, StreamingCorrelator};
 use crate::imaging::layout::LayoutSpec;
 use crate::imaging::metrics::image_metrics;
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::{
-    plan_frame, reconstruct_planned, slice_buckets, HistogramSet, Method, ReconSettings,
+    frame_buckets, plan_frame, reconstruct_planned, slice_buckets, HistogramSet, Method,
+    ReconSettings,
 };
 use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
 use crate::imaging::truth::{matching_distance, truth_cells};
@@ -245,6 +246,11 @@ pub struct FrameFigure {
     pub seconds: f64,
     /// Median wall time of slice detection and the flat fields, s.
     pub setup_seconds: f64,
+    /// Of `seconds`: the bucket pass alone (every slice's window summed from the histograms), s.
+    pub bucket_seconds: f64,
+    /// Of `seconds`: the correlation kernel alone (lit counts and one weighted sum per slice
+    /// over all patterns), s.
+    pub kernel_seconds: f64,
     /// Patterns of the frame.
     pub patterns: usize,
     /// Cells of the layout.
@@ -339,8 +345,16 @@ pub fn frame_cases() -> Vec<(String, LayoutSpec, Option<f64>)> {
             LayoutSpec::retina(8, 40, 25.0),
             Some(PAPER_RETINA_8X40_S),
         ),
-        ("retina_12x60".into(), LayoutSpec::retina(12, 60, 25.0), None),
-        ("retina_16x80".into(), LayoutSpec::retina(16, 80, 25.0), None),
+        (
+            "retina_12x60".into(),
+            LayoutSpec::retina(12, 60, 25.0),
+            None,
+        ),
+        (
+            "retina_16x80".into(),
+            LayoutSpec::retina(16, 80, 25.0),
+            None,
+        ),
         (
             "cartesian_64x64".into(),
             LayoutSpec::cartesian(64, 64, 25.0),
@@ -369,15 +383,41 @@ fn frame_figure(
                 &data.histograms,
             ));
         });
-        (setup_seconds, seconds, plan.slices.len())
+        let m = data.patterns.len();
+        let bucket_seconds = median_time(repeats, || {
+            std::hint::black_box(frame_buckets(&settings, &plan, &data.histograms, m));
+        });
+        let buckets = frame_buckets(&settings, &plan, &data.histograms, m);
+        let used = buckets.first().map(|(u, _)| u.clone()).unwrap_or_default();
+        let weights: Vec<Vec<f64>> = buckets
+            .iter()
+            .map(|(_, b)| {
+                let mean = b.iter().sum::<f64>() / b.len().max(1) as f64;
+                b.iter().map(|x| x - mean).collect()
+            })
+            .filter(|w: &Vec<f64>| w.len() == used.len())
+            .collect();
+        let refs: Vec<&[f64]> = weights.iter().map(Vec::as_slice).collect();
+        let kernel_seconds = median_time(repeats, || {
+            std::hint::black_box(lit_sums_parallel(&data.patterns, &used, &refs).ok());
+        });
+        (
+            setup_seconds,
+            seconds,
+            bucket_seconds,
+            kernel_seconds,
+            plan.slices.len(),
+        )
     };
-    let (setup_seconds, seconds, slices) = match pool {
+    let (setup_seconds, seconds, bucket_seconds, kernel_seconds, slices) = match pool {
         Some(p) => p.install(run),
         None => run(),
     };
     FrameFigure {
         seconds,
         setup_seconds,
+        bucket_seconds,
+        kernel_seconds,
         patterns: data.patterns.len(),
         cells: data.patterns.cells(),
         slices,
@@ -475,7 +515,8 @@ async fn solver_figures(
     let prepared = &data.prepared;
     let mut plan = plan_frame(&settings_for(prepared, Method::Gi), &data.histograms);
     // The slice of the target; the pentagram scene has one.
-    plan.slices.retain(|s| matching_distance(&prepared.scene, s.window.depth_m).is_some());
+    plan.slices
+        .retain(|s| matching_distance(&prepared.scene, s.window.depth_m).is_some());
     plan.slices.truncate(1);
     let Some(slice) = plan.slices.first().cloned() else {
         return Err(Error::invalid(
@@ -523,7 +564,8 @@ async fn solver_figures(
         };
         let mut cells = Vec::new();
         let seconds = median_time(3, || {
-            let problem = CellProblem::new(&data.patterns, &used, &bucket, &slice.flat, slice.scale);
+            let problem =
+                CellProblem::new(&data.patterns, &used, &bucket, &slice.flat, slice.scale);
             cells = cgls(&problem, &converged).cells;
         });
         out.insert(
@@ -566,7 +608,10 @@ pub async fn throughput(
             name.clone(),
             frame_figure(&data, options.repeats, paper, Some(&pool)),
         );
-        threaded.insert(name.clone(), frame_figure(&data, options.repeats, paper, None));
+        threaded.insert(
+            name.clone(),
+            frame_figure(&data, options.repeats, paper, None),
+        );
         if name == "retina_8x40" || name == "cartesian_64x64" {
             progress(&format!("streaming {name}"));
             let figure = pool.install(|| streaming_figure(&data, options.repeats))?;

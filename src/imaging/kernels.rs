@@ -116,13 +116,13 @@ impl KernelError {
 }
 
 /// Per-cell lit counts and weighted sums over a list of patterns: what the correlation needs from
-/// the patterns, once per slice.
+/// the patterns, once per slice. `T` is `f64`, or `u64` for the exact integer kernel.
 #[derive(Debug, Clone, PartialEq)]
-pub struct LitSums {
+pub struct LitSums<T = f64> {
     /// `lit[c]`: how many of the used patterns light cell `c`.
     pub lit: Vec<u32>,
     /// `sums[j][c] = sum_k A[used[k]][c] * weights[j][k]`, one vector per weight vector.
-    pub sums: Vec<Vec<f64>>,
+    pub sums: Vec<Vec<T>>,
 }
 
 /// Per-cell lit counts and, for each weight vector, the per-cell weighted sums over the patterns
@@ -140,17 +140,12 @@ pub fn lit_sums(
     validate(patterns, used, weights)?;
     let words = patterns.words_per_pattern();
     let zero = vec![0u64; words];
-    let sets = used.len().div_ceil(SET);
     let mut acc = Accumulator::new(words, weights.len());
     let mut block = vec![Tile::default(); words.div_ceil(2)];
     let mut set_weights = vec![0f64; weights.len() * SET];
-    for s in 0..sets {
+    for s in 0..used.len().div_ceil(SET) {
         let first = s * SET;
-        let rows: [&[u64]; SET] = std::array::from_fn(|q| match used.get(first + q) {
-            Some(&m) => patterns.pattern(m),
-            None => &zero,
-        });
-        transpose_set(&rows, &mut block);
+        transpose_used_set(patterns, used, first, &zero, &mut block);
         for (j, w) in weights.iter().enumerate() {
             for (q, out) in set_weights[j * SET..(j + 1) * SET].iter_mut().enumerate() {
                 *out = w.get(first + q).copied().unwrap_or(0.0);
@@ -186,14 +181,7 @@ pub fn lit_sums_parallel(
         || lit_sums_parallel(patterns, &used[mid..], &high),
     );
     let (mut a, b) = (a?, b?);
-    for (x, y) in a.lit.iter_mut().zip(&b.lit) {
-        *x += y;
-    }
-    for (sa, sb) in a.sums.iter_mut().zip(&b.sums) {
-        for (x, y) in sa.iter_mut().zip(sb) {
-            *x += y;
-        }
-    }
+    a.merge(&b);
     Ok(a)
 }
 
@@ -204,7 +192,7 @@ pub fn pattern_sums_parallel(
     used: &[usize],
     values: &[&[f64]],
 ) -> Result<Vec<Vec<f64>>, KernelError> {
-    validate(patterns, used, &[])?;
+    validate::<f64>(patterns, used, &[])?;
     if used.len() <= PARALLEL_CHUNK {
         return pattern_sums(patterns, used, values);
     }
@@ -218,6 +206,155 @@ pub fn pattern_sums_parallel(
         x.extend(y);
     }
     Ok(a)
+}
+
+/// Largest weight [`lit_sums_counts`] takes: 32 of them (one set) must fit a 16-bit lane.
+pub const MAX_COUNT_WEIGHT: u64 = 2047;
+
+impl<T: Copy + std::ops::AddAssign> LitSums<T> {
+    /// Adds the counts and sums of `other` (the same cells and vectors, other patterns).
+    fn merge(&mut self, other: &Self) {
+        for (x, y) in self.lit.iter_mut().zip(&other.lit) {
+            *x += y;
+        }
+        for (sa, sb) in self.sums.iter_mut().zip(&other.sums) {
+            for (x, y) in sa.iter_mut().zip(sb) {
+                *x += *y;
+            }
+        }
+    }
+}
+
+/// Per-cell lit counts and exact per-cell sums of small non-negative integer weights, such as
+/// raw (uncentred) buckets of photon counts.
+pub type CountSums = LitSums<u64>;
+
+/// [`lit_sums`] for integer weights of at most [`MAX_COUNT_WEIGHT`], exact. Returns `Ok(None)`
+/// when a weight is larger (the caller then uses the `f64` kernel).
+///
+/// Four 16-bit lanes (one weight vector each) share one `u64`, so a table entry is 8 bytes
+/// instead of 32 and the four tables of a set fit in 8 KiB of L1; one lookup is one scalar load
+/// and one add for all four vectors. A lane holds at most `32 * 2047 < 2^16` per set, and the
+/// packed accumulators are spilled into per-lane `u64` totals before any lane can overflow.
+/// Centring afterwards in integers (`M S_c - n_c sum_m b_m`) is exact, unlike subtracting a
+/// mean in `f64`.
+pub fn lit_sums_counts(
+    patterns: &PatternSet,
+    used: &[usize],
+    weights: &[&[u64]],
+) -> Result<Option<CountSums>, KernelError> {
+    validate(patterns, used, weights)?;
+    let largest = weights
+        .iter()
+        .flat_map(|w| w.iter())
+        .copied()
+        .max()
+        .unwrap_or(0);
+    if largest > MAX_COUNT_WEIGHT {
+        return Ok(None);
+    }
+    // Sets a packed accumulator can take before a lane could pass 2^16 - 1.
+    let per_spill = (u64::from(u16::MAX) / (SET as u64 * largest.max(1))).max(1) as usize;
+    let words = patterns.words_per_pattern();
+    let positions = words * 64;
+    let cells = patterns.cells();
+    let zero = vec![0u64; words];
+    let sets = used.len().div_ceil(SET);
+    let mut lit = Accumulator::new(words, 0);
+    let mut block = vec![Tile::default(); words.div_ceil(2)];
+    let mut sums = vec![vec![0u64; cells]; weights.len()];
+    let mut packed = vec![0u64; positions];
+    let mut tables = [[0u64; 256]; GROUPS];
+    for (chunk_index, chunk) in weights.chunks(4).enumerate() {
+        let first_vector = chunk_index * 4;
+        let mut totals = vec![[0u64; 4]; positions];
+        packed.fill(0);
+        let mut pending = 0;
+        for s in 0..sets {
+            let first = s * SET;
+            transpose_used_set(patterns, used, first, &zero, &mut block);
+            if chunk_index == 0 {
+                lit.add_set(&block, &[]);
+            }
+            for (g, table) in tables.iter_mut().enumerate() {
+                let w: [u64; GROUP] = std::array::from_fn(|i| {
+                    chunk.iter().enumerate().fold(0u64, |acc, (lane, v)| {
+                        acc | (v.get(first + g * GROUP + i).copied().unwrap_or(0) << (16 * lane))
+                    })
+                });
+                build_table_packed(table, &w);
+            }
+            accumulate(&tables, &block, &mut packed);
+            pending += 1;
+            if pending == per_spill || s + 1 == sets {
+                for (t, p) in totals.iter_mut().zip(packed.iter_mut()) {
+                    for (lane, t) in t.iter_mut().enumerate() {
+                        *t += (*p >> (16 * lane)) & 0xffff;
+                    }
+                    *p = 0;
+                }
+                pending = 0;
+            }
+        }
+        for (lane, out) in sums
+            .iter_mut()
+            .skip(first_vector)
+            .take(chunk.len())
+            .enumerate()
+        {
+            for (c, o) in out.iter_mut().enumerate() {
+                *o = totals.get(position(c)).map_or(0, |t| t[lane]);
+            }
+        }
+    }
+    if weights.is_empty() {
+        for s in 0..sets {
+            transpose_used_set(patterns, used, s * SET, &zero, &mut block);
+            lit.add_set(&block, &[]);
+        }
+    }
+    Ok(Some(CountSums {
+        lit: lit.read_out(cells).lit,
+        sums,
+    }))
+}
+
+/// [`lit_sums_counts`] split into pieces of [`PARALLEL_CHUNK`] patterns for rayon. Integer sums
+/// do not depend on the order of addition, so the result is exact whatever the split.
+pub fn lit_sums_counts_parallel(
+    patterns: &PatternSet,
+    used: &[usize],
+    weights: &[&[u64]],
+) -> Result<Option<CountSums>, KernelError> {
+    if used.len() <= PARALLEL_CHUNK || weights.iter().any(|w| w.len() != used.len()) {
+        return lit_sums_counts(patterns, used, weights);
+    }
+    let mid = (used.len() / PARALLEL_CHUNK / 2).max(1) * PARALLEL_CHUNK;
+    let low: Vec<&[u64]> = weights.iter().map(|w| &w[..mid]).collect();
+    let high: Vec<&[u64]> = weights.iter().map(|w| &w[mid..]).collect();
+    let (a, b) = rayon::join(
+        || lit_sums_counts_parallel(patterns, &used[..mid], &low),
+        || lit_sums_counts_parallel(patterns, &used[mid..], &high),
+    );
+    let (Some(mut a), Some(b)) = (a?, b?) else {
+        return Ok(None);
+    };
+    a.merge(&b);
+    Ok(Some(a))
+}
+
+/// Subset sums of eight packed weights by doubling: `table[b] = sum_{i in b} w[i]`, lane-wise
+/// (no lane overflows: the caller bounds every lane's total).
+#[inline(always)]
+fn build_table_packed(table: &mut [u64; 256], w: &[u64; GROUP]) {
+    table[0] = 0;
+    for (i, &wi) in w.iter().enumerate() {
+        let half = 1usize << i;
+        let (lo, hi) = table.split_at_mut(half);
+        for (h, &l) in hi[..half].iter_mut().zip(lo.iter()) {
+            *h = l + wi;
+        }
+    }
 }
 
 /// The plain loop over lit bits, kept as the definition [`lit_sums`] is tested and benchmarked
@@ -254,7 +391,7 @@ pub fn pattern_sums(
     used: &[usize],
     values: &[&[f64]],
 ) -> Result<Vec<Vec<f64>>, KernelError> {
-    validate(patterns, used, &[])?;
+    validate::<f64>(patterns, used, &[])?;
     let words = patterns.words_per_pattern();
     let cells = patterns.cells();
     let mut out = vec![vec![0f64; used.len()]; values.len()];
@@ -290,7 +427,7 @@ pub fn pattern_sums_reference(
     used: &[usize],
     values: &[&[f64]],
 ) -> Result<Vec<Vec<f64>>, KernelError> {
-    validate(patterns, used, &[])?;
+    validate::<f64>(patterns, used, &[])?;
     let n = patterns.cells();
     Ok(values
         .iter()
@@ -308,7 +445,7 @@ pub fn pattern_sums_reference(
         .collect())
 }
 
-fn validate(patterns: &PatternSet, used: &[usize], weights: &[&[f64]]) -> Result<(), KernelError> {
+fn validate<T>(patterns: &PatternSet, used: &[usize], weights: &[&[T]]) -> Result<(), KernelError> {
     if u32::try_from(used.len()).is_err() {
         return Err(KernelError::TooManyPatterns { count: used.len() });
     }
@@ -429,6 +566,21 @@ fn transpose_set(rows: &[&[u64]; SET], tiles: &mut [Tile]) {
     }
 }
 
+/// Transposes the set of `used` patterns starting at `first` (missing ones read as `dark`).
+fn transpose_used_set(
+    patterns: &PatternSet,
+    used: &[usize],
+    first: usize,
+    dark: &[u64],
+    tiles: &mut [Tile],
+) {
+    let rows: [&[u64]; SET] = std::array::from_fn(|q| match used.get(first + q) {
+        Some(&m) => patterns.pattern(m),
+        None => dark,
+    });
+    transpose_set(&rows, tiles);
+}
+
 /// Per byte of `x`, the number of set bits (each result byte is 0..=8).
 #[inline(always)]
 fn byte_popcounts(x: u64) -> u64 {
@@ -483,11 +635,7 @@ fn build_table_1(table: &mut [f64; 256], w: &[f64; 8]) {
 /// group `g`, `tiles` the set's transposed bits (see [`transpose_set`]), `acc` the chunk's
 /// accumulators in position order.
 #[inline(always)]
-fn accumulate<const P: usize>(
-    tables: &[[[Pair; P]; 256]; GROUPS],
-    tiles: &[Tile],
-    acc: &mut [[Pair; P]],
-) {
+fn accumulate<E: TableEntry>(tables: &[[E; 256]; GROUPS], tiles: &[Tile], acc: &mut [E]) {
     let (rows, _) = acc.as_chunks_mut::<8>();
     let (columns, _) = rows.as_chunks_mut::<8>();
     for (j, column) in columns.iter_mut().enumerate() {
@@ -500,14 +648,34 @@ fn accumulate<const P: usize>(
             for (k, a) in row.iter_mut().enumerate() {
                 let mut s = *a;
                 for (table, &t) in tables.iter().zip(&tw) {
-                    let e = &table[((t >> (8 * k)) & 0xff) as usize];
-                    for p in 0..P {
-                        s[p].add(&e[p]);
-                    }
+                    s.add_entry(&table[((t >> (8 * k)) & 0xff) as usize]);
                 }
                 *a = s;
             }
         }
+    }
+}
+
+/// A table entry and accumulator of [`accumulate`]: `P` pairs of `f64` lanes, or four packed
+/// 16-bit integer lanes in a `u64` (their sums never carry across lanes: the caller bounds
+/// them).
+trait TableEntry: Copy {
+    fn add_entry(&mut self, other: &Self);
+}
+
+impl<const P: usize> TableEntry for [Pair; P] {
+    #[inline(always)]
+    fn add_entry(&mut self, other: &Self) {
+        for (a, b) in self.iter_mut().zip(other) {
+            a.add(b);
+        }
+    }
+}
+
+impl TableEntry for u64 {
+    #[inline(always)]
+    fn add_entry(&mut self, other: &Self) {
+        *self += *other;
     }
 }
 
@@ -1223,6 +1391,69 @@ mod tests {
                 let scale: Vec<f64> = s.iter().map(|x| x.abs()).collect();
                 assert_close(f, s, &scale, 1e-12, "pattern sums");
             }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(96))]
+
+        #[test]
+        fn count_sums_are_exact(
+            cells in prop_oneof![1usize..=200, 1usize..=3000, Just(4096usize)],
+            m in prop_oneof![0usize..=400, 0usize..=20],
+            vectors in 0usize..=6,
+            largest in prop_oneof![Just(0u64), 1u64..=40, Just(MAX_COUNT_WEIGHT)],
+            seed in any::<u64>(),
+        ) {
+            let set = patterns(seed, m, cells);
+            let mut rng = Rng::new(seed ^ 0xc0de);
+            let used: Vec<usize> = (0..m).filter(|_| rng.below(5) != 0).collect();
+            let weights: Vec<Vec<u64>> = (0..vectors)
+                .map(|_| used.iter().map(|_| rng.below(largest + 1)).collect())
+                .collect();
+            let refs: Vec<&[u64]> = weights.iter().map(|w| &w[..]).collect();
+            let fast = lit_sums_counts(&set, &used, &refs).expect("valid").expect("small weights");
+            // The definition, in integers.
+            let mut lit = vec![0u32; cells];
+            let mut sums = vec![vec![0u64; cells]; vectors];
+            for (k, &i) in used.iter().enumerate() {
+                for_each_lit(set.pattern(i), cells, |c| {
+                    lit[c] += 1;
+                    for (s, w) in sums.iter_mut().zip(&weights) {
+                        s[c] += w[k];
+                    }
+                });
+            }
+            prop_assert_eq!(fast.lit, lit);
+            prop_assert_eq!(fast.sums, sums);
+        }
+    }
+
+    #[test]
+    fn count_sums_hand_large_weights_back_and_refuse_bad_input() {
+        let set = patterns(3, 40, 100);
+        let used: Vec<usize> = (0..40).collect();
+        let mut w = vec![1u64; 40];
+        w[7] = MAX_COUNT_WEIGHT + 1;
+        assert_eq!(lit_sums_counts(&set, &used, &[&w]).expect("valid"), None);
+        let short = vec![1u64; 39];
+        let e = lit_sums_counts(&set, &used, &[&short]).expect_err("length");
+        assert_eq!(e.kind(), "weight-length");
+        let e = lit_sums_counts(&set, &[40], &[]).expect_err("range");
+        assert_eq!(e.kind(), "pattern-out-of-range");
+        // A long run of all-lit patterns at the largest weight spills before any lane overflows.
+        let mut all = PatternSet::new(70);
+        for _ in 0..3000 {
+            all.push_words(&[u64::MAX, u64::MAX]);
+        }
+        let used: Vec<usize> = (0..3000).collect();
+        let w = vec![MAX_COUNT_WEIGHT; 3000];
+        let r = lit_sums_counts(&all, &used, &[&w, &w, &w, &w, &w])
+            .expect("valid")
+            .expect("small");
+        assert!(r.lit.iter().all(|&l| l == 3000));
+        for s in &r.sums {
+            assert!(s.iter().all(|&x| x == 3000 * MAX_COUNT_WEIGHT));
         }
     }
 

@@ -7,10 +7,12 @@
 //! (two passes, f64), and `G(c) = (1/M) sum_m (B_m - <B>) x_mc`, which is the same quantity
 //! without the cancellation. A bucket that does not vary gives an empty slice, flagged, never NaN.
 
+use super::kernels::{
+    lit_sums_counts_parallel, lit_sums_parallel, pattern_sums_parallel, LitSums, MAX_COUNT_WEIGHT,
+};
 use super::layout::Layout;
 use super::patterns::PatternSet;
 use super::solvers::{cgls, tv, CellGrid, CellProblem, CglsOptions, SolveDiagnostics, TvOptions};
-use super::kernels::{lit_sums_parallel, pattern_sums_parallel};
 use r3dcgi_drivers::{BinSettings, DMD_COLS, DMD_ROWS};
 use r3dcgi_sim::physics::{
     beam_radius_mm, detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
@@ -419,6 +421,21 @@ pub fn slice_buckets(
     (d.used, d.bucket)
 }
 
+/// [`slice_buckets`] for every slice of `plan` in the single pass the reconstruction uses (for
+/// benchmarks that time the stages apart).
+pub fn frame_buckets(
+    settings: &ReconSettings<'_>,
+    plan: &FramePlan,
+    histograms: &HistogramSet,
+    m: usize,
+) -> Vec<(Vec<usize>, Vec<f64>)> {
+    let windows: Vec<SliceWindow> = plan.slices.iter().map(|s| s.window.clone()).collect();
+    frame_data(settings, histograms, m.min(histograms.len()), &windows)
+        .into_iter()
+        .map(|d| (d.used, d.bucket))
+        .collect()
+}
+
 fn slice_data(
     settings: &ReconSettings<'_>,
     histograms: &HistogramSet,
@@ -435,8 +452,8 @@ fn slice_data(
 }
 
 /// Every slice's data in one pass over the histograms, each row read once for all windows (the
-/// histograms are the largest array here; this pass is bound by reading them). Counts are summed
-/// exactly in u64.
+/// histograms are the largest array here, and each 1024-bin row is a page of its own, so this
+/// pass waits on memory rather than arithmetic). Counts are summed exactly.
 fn frame_data(
     settings: &ReconSettings<'_>,
     histograms: &HistogramSet,
@@ -453,20 +470,28 @@ fn frame_data(
         .collect();
     let cap = settings.saturation_counts.unwrap_or(u32::MAX);
     let check = settings.saturation_counts.is_some();
+    // With the saturation check on, a window whose every bin is below `cap` sums below
+    // `cap * len`; when that fits in u32 the sum runs in 32-bit lanes (twice as many per SSE2
+    // register), and a window with a bin at `cap` is dropped whatever its sum.
+    let narrow = |len: usize| check && u64::from(cap) * len as u64 <= u64::from(u32::MAX);
     for i in 0..m {
         let row = histograms.row(i);
         let flagged = histograms.saturated.get(i).copied().unwrap_or(false);
         for (d, w) in data.iter_mut().zip(windows) {
             let bins = row.get(w.first_bin..w.end_bin).unwrap_or(&[]);
-            let sum: u64 = bins.iter().map(|&c| u64::from(c)).sum();
-            // No early exit, so it vectorises; the window is in L1 after the sum.
+            // No early exit, so these vectorise; the window is in L1 after the first.
             let over = check && bins.iter().fold(false, |a, &c| a | (c >= cap));
             if flagged || over {
                 d.saturated += 1;
-            } else {
-                d.used.push(i);
-                d.bucket.push(sum as f64);
+                continue;
             }
+            let sum = if narrow(bins.len()) {
+                u64::from(bins.iter().fold(0u32, |a, &c| a.wrapping_add(c)))
+            } else {
+                bins.iter().map(|&c| u64::from(c)).sum()
+            };
+            d.used.push(i);
+            d.bucket.push(sum as f64);
         }
     }
     data
@@ -481,7 +506,10 @@ fn unusable(d: &SliceData, m: usize) -> Option<String> {
                 d.saturated
             )
         } else {
-            format!("{} pattern(s): a correlation needs at least 2", d.used.len())
+            format!(
+                "{} pattern(s): a correlation needs at least 2",
+                d.used.len()
+            )
         });
     }
     let (mean, var) = mean_and_variance(&d.bucket);
@@ -522,6 +550,46 @@ fn centred(values: &[f64]) -> Vec<f64> {
     values.iter().map(|v| v - mean).collect()
 }
 
+/// `M` times the centred correlation sums `sum_m A_mc (b_m - <b>)` of integer buckets, exact:
+/// the integer kernel gives `S_c = sum_m A_mc b_m` and `n_c`, and `M S_c - n_c sum_m b_m` is
+/// formed in `i64` (exact, and exact again as f64 below 2^53). `None` when a bucket is not a small non-negative
+/// integer (the caller then centres in f64).
+fn centred_count_sums<'a>(
+    patterns: &PatternSet,
+    used: &[usize],
+    buckets: impl Iterator<Item = &'a [f64]>,
+) -> Option<LitSums> {
+    let as_counts = |b: &[f64]| -> Option<Vec<u64>> {
+        b.iter()
+            .map(|&x| {
+                (x >= 0.0 && x <= MAX_COUNT_WEIGHT as f64 && x.fract() == 0.0).then_some(x as u64)
+            })
+            .collect()
+    };
+    let counts: Vec<Vec<u64>> = buckets.map(as_counts).collect::<Option<_>>()?;
+    let refs: Vec<&[u64]> = counts.iter().map(Vec::as_slice).collect();
+    // With M <= 2^20 patterns every product below is under 2^52, so i64 holds it exactly and
+    // converts to f64 in one instruction (i128 would need a library call per cell).
+    if used.len() > 1 << 20 {
+        return None;
+    }
+    let raw = lit_sums_counts_parallel(patterns, used, &refs).ok()??;
+    let m = used.len() as i64;
+    let sums = raw
+        .sums
+        .iter()
+        .zip(&counts)
+        .map(|(s, b)| {
+            let total = b.iter().sum::<u64>() as i64;
+            s.iter()
+                .zip(&raw.lit)
+                .map(|(&sc, &nc)| (m * sc as i64 - i64::from(nc) * total) as f64)
+                .collect()
+        })
+        .collect();
+    Some(LitSums { lit: raw.lit, sums })
+}
+
 /// Reconstructs the slices `group` (indices into `plan`), which all use the same patterns.
 fn reconstruct_group(
     settings: &ReconSettings<'_>,
@@ -534,34 +602,52 @@ fn reconstruct_group(
     let n = patterns.cells();
     let used = &data[group[0]].used;
     let mf = used.len() as f64;
-    let dgi = settings.method == Method::Dgi;
-    // Weight vectors for the kernel: every slice's centred bucket, then (DGI) every slice's
-    // centred pattern power under its flat field.
-    // The solvers need only the lit counts from here.
-    let correlates = matches!(settings.method, Method::Gi | Method::Dgi);
-    let mut weights: Vec<Vec<f64>> = if correlates {
-        group.iter().map(|&i| centred(&data[i].bucket)).collect()
-    } else {
-        Vec::new()
-    };
     let mut mean_power = Vec::new();
-    if dgi {
-        let flats: Vec<&[f64]> = group.iter().map(|&i| &plan.slices[i].flat[..]).collect();
-        let powers = pattern_sums_parallel(patterns, used, &flats).unwrap_or_default();
-        for p in powers {
-            mean_power.push(p.iter().sum::<f64>() / mf);
-            weights.push(centred(&p));
+    let dgi = settings.method == Method::Dgi;
+    // Photon-count buckets small enough for the exact integer kernel (the common case at a few
+    // photons per pattern) go through it; everything else through the f64 kernel. The exact
+    // path's sums are the centred numerators times M (see `centred_count_sums`).
+    let exact = if settings.method == Method::Gi {
+        centred_count_sums(patterns, used, group.iter().map(|&i| &data[i].bucket[..]))
+    } else {
+        None
+    };
+    let scaled_by_m = exact.is_some();
+    let computed = match exact {
+        Some(s) => Ok(s),
+        None => {
+            // Weight vectors for the f64 kernel: every slice's centred bucket, then (DGI) every
+            // slice's centred pattern power under its flat field. The solvers need only the lit
+            // counts from here.
+            let mut weights: Vec<Vec<f64>> = if matches!(settings.method, Method::Gi | Method::Dgi)
+            {
+                group.iter().map(|&i| centred(&data[i].bucket)).collect()
+            } else {
+                Vec::new()
+            };
+            if dgi {
+                let flats: Vec<&[f64]> = group.iter().map(|&i| &plan.slices[i].flat[..]).collect();
+                let powers = pattern_sums_parallel(patterns, used, &flats).unwrap_or_default();
+                for p in powers {
+                    mean_power.push(p.iter().sum::<f64>() / mf);
+                    weights.push(centred(&p));
+                }
+            }
+            let refs: Vec<&[f64]> = weights.iter().map(Vec::as_slice).collect();
+            lit_sums_parallel(patterns, used, &refs)
         }
-    }
-    let refs: Vec<&[f64]> = weights.iter().map(Vec::as_slice).collect();
-    let sums = match lit_sums_parallel(patterns, used, &refs) {
+    };
+    let sums = match computed {
         Ok(s) => s,
         Err(e) => {
             return group
                 .iter()
                 .map(|&i| {
                     let reason = format!("the correlation kernel refused the data: {e}");
-                    (i, empty_slice(&plan.slices[i].window, n, &data[i], reason, 0))
+                    (
+                        i,
+                        empty_slice(&plan.slices[i].window, n, &data[i], reason, 0),
+                    )
                 })
                 .collect();
         }
@@ -593,6 +679,17 @@ fn reconstruct_group(
             let mut out = vec![0f64; n];
             let mut solver = None;
             match settings.method {
+                Method::Gi if g.len() == n && scaled_by_m => {
+                    // g = M * centred numerator and M^2 var(x_c) = n_c (M - n_c), exactly: one
+                    // division per cell.
+                    for c in 0..n {
+                        let lit = f64::from(sums.lit[c]);
+                        let spread = lit * (mf - lit);
+                        if spread > 0.0 && flat[c] > 0.0 {
+                            out[c] = g[c] / (spread * flat[c] * k);
+                        }
+                    }
+                }
                 Method::Gi if g.len() == n => {
                     for c in 0..n {
                         let var_c = mean_x[c] * (1.0 - mean_x[c]);
@@ -793,7 +890,10 @@ mod tests {
     #[test]
     fn the_separable_flat_field_is_the_per_mirror_sum() {
         let scene = Scene::builtin("paper").expect("scene");
-        for spec in [LayoutSpec::retina(8, 40, 25.0), LayoutSpec::cartesian(24, 24, 40.0)] {
+        for spec in [
+            LayoutSpec::retina(8, 40, 25.0),
+            LayoutSpec::cartesian(24, 24, 40.0),
+        ] {
             let layout = spec.build().expect("layout");
             let proj = layout.projection();
             for depth in [6.0, 9.0, 2500.0] {
