@@ -18,7 +18,9 @@
 
 use crate::acquire::acquire;
 use crate::error::{Error, Result};
-use crate::imaging::kernels::{lit_sums_parallel, StreamingCorrelator};
+use crate::imaging::kernels::{
+    lit_sums_counts_parallel, lit_sums_parallel, StreamingCorrelator, MAX_COUNT_WEIGHT,
+};
 use crate::imaging::layout::LayoutSpec;
 use crate::imaging::metrics::image_metrics;
 use crate::imaging::patterns::PatternFamily;
@@ -194,8 +196,10 @@ pub async fn upload(frames: usize) -> Result<UploadFigure> {
     })
 }
 
-/// The median of `repeats` timings of `f`, s.
+/// The median of `repeats` timings of `f`, s, after one untimed call (first-touch page faults
+/// and cold caches belong to no repeat).
 pub fn median_time(repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
     let mut t: Vec<f64> = (0..repeats.max(1))
         .map(|_| {
             let s = Instant::now();
@@ -249,7 +253,7 @@ pub struct FrameFigure {
     /// Of `seconds`: the bucket pass alone (every slice's window summed from the histograms), s.
     pub bucket_seconds: f64,
     /// Of `seconds`: the correlation kernel alone (lit counts and one weighted sum per slice
-    /// over all patterns), s.
+    /// over all patterns; the exact integer kernel when the buckets are small counts), s.
     pub kernel_seconds: f64,
     /// Patterns of the frame.
     pub patterns: usize,
@@ -398,8 +402,22 @@ fn frame_figure(
             .filter(|w: &Vec<f64>| w.len() == used.len())
             .collect();
         let refs: Vec<&[f64]> = weights.iter().map(Vec::as_slice).collect();
+        // The kernel GI runs: the exact integer one when the buckets are small photon counts.
+        let counts: Vec<Vec<u64>> = buckets
+            .iter()
+            .map(|(_, b)| b.iter().map(|&x| x as u64).collect())
+            .filter(|c: &Vec<u64>| c.len() == used.len())
+            .collect();
+        let count_refs: Vec<&[u64]> = counts.iter().map(Vec::as_slice).collect();
+        let integer = counts.iter().flatten().all(|&c| c <= MAX_COUNT_WEIGHT);
         let kernel_seconds = median_time(repeats, || {
-            std::hint::black_box(lit_sums_parallel(&data.patterns, &used, &refs).ok());
+            if integer {
+                std::hint::black_box(
+                    lit_sums_counts_parallel(&data.patterns, &used, &count_refs).ok(),
+                );
+            } else {
+                std::hint::black_box(lit_sums_parallel(&data.patterns, &used, &refs).ok());
+            }
         });
         (
             setup_seconds,
