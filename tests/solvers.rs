@@ -104,7 +104,7 @@ fn least_squares_beats_correlation_by_10_db_on_the_pentagram() {
 #[test]
 fn at_one_pulse_per_pattern_tv_still_gains_most_of_10_db() {
     // Photon-noise limited: about 500 detected photons per pattern. Measured (seed 1): retina
-    // +9.3 dB, Cartesian +10.9 dB; asserted with a margin.
+    // +9.95 dB (seeds 2-6: 7.5 to 9.7), Cartesian +10.6 dB; asserted with a margin.
     for spec in [
         LayoutSpec::retina(8, 40, 25.0),
         LayoutSpec::cartesian(64, 64, 25.0),
