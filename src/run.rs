@@ -13,10 +13,10 @@ use crate::imaging::layout::{Layout, LayoutSpec, LayoutSummary};
 use crate::imaging::metrics::{image_metrics, redundancy};
 use crate::imaging::patterns::{PatternFamily, PatternSet};
 use crate::imaging::recon::{
-    plan_frame, reconstruct, reconstruct_planned, slice_buckets, FramePlan, HistogramSet, Method,
+    plan_frame, reconstruct, reconstruct_planned_cgls, FramePlan, HistogramSet, Method,
     ReconSettings, SliceResult,
 };
-use crate::imaging::solvers::{cgls, CellProblem, CglsOptions, ColumnScaling, SolveDiagnostics};
+use crate::imaging::solvers::{CglsOptions, ColumnScaling, SolveDiagnostics};
 use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
 use crate::render;
 use ndarray::Array2;
@@ -564,31 +564,30 @@ pub fn reconstruct_planned_with_stop(
     patterns: &PatternSet,
     histograms: &HistogramSet,
 ) -> Vec<SliceResult> {
-    if settings.method != Method::Cgls || cgls_stop == CglsStop::Discrepancy {
-        return reconstruct_planned(settings, plan, patterns, histograms);
-    }
-    // The reasons a slice is empty come before, and do not depend on, the estimator; `gi`
-    // finds them at the cost of one correlation instead of an early-stopped solve that would be
-    // thrown away.
-    let gi = ReconSettings {
-        method: Method::Gi,
-        ..settings.clone()
+    let options = match cgls_stop {
+        CglsStop::Discrepancy => CglsOptions::default(),
+        CglsStop::Converged => converged_cgls_options(patterns.cells()),
     };
-    let mut results = reconstruct_planned(&gi, plan, patterns, histograms);
-    let options = converged_cgls_options(patterns.cells());
-    // One result per planned slice, in the plan's order.
-    for (r, slice) in results.iter_mut().zip(&plan.slices) {
-        if r.empty_reason.is_some() {
-            continue;
-        }
-        let (used, bucket) = slice_buckets(settings, histograms, patterns.len(), &slice.window);
-        let problem = CellProblem::new(patterns, &used, &bucket, &slice.flat, slice.scale);
-        let solution = cgls(&problem, &options);
-        // The problem has one column per cell of `patterns`, as the result has.
-        r.cells = solution.cells;
-        r.solver = Some(solution.diagnostics);
+    reconstruct_planned_cgls(settings, plan, patterns, histograms, &options)
+}
+
+/// How a run's data is reconstructed with `method`: its layout and instrument, the spec's time
+/// axis and pulses, the detector's saturation limit and the report's slice limit.
+pub fn recon_settings<'a>(
+    layout: &'a Layout,
+    scene: &'a Scene,
+    spec: &RunSpec,
+    method: Method,
+) -> ReconSettings<'a> {
+    ReconSettings {
+        layout,
+        scene,
+        bins: spec.bins,
+        pulses_per_pattern: spec.pulses_per_pattern,
+        saturation_counts: Some(scene.detector.saturation_counts_per_bin),
+        method,
+        max_slices: MAX_SLICES,
     }
-    results
 }
 
 /// Writes the raw data, the reconstruction and `summary.json` of an acquisition into `dir`.
@@ -820,15 +819,7 @@ fn reconstruct_and_write(
     method: Method,
     cgls_stop: CglsStop,
 ) -> Result<(Vec<SliceSummary>, f64)> {
-    let settings = ReconSettings {
-        layout,
-        scene,
-        bins: spec.bins,
-        pulses_per_pattern: spec.pulses_per_pattern,
-        saturation_counts: Some(scene.detector.saturation_counts_per_bin),
-        method,
-        max_slices: MAX_SLICES,
-    };
+    let settings = recon_settings(layout, scene, spec, method);
     let t = Instant::now();
     let plan = plan_frame(&settings, histograms);
     let results = reconstruct_planned_with_stop(&settings, cgls_stop, &plan, patterns, histograms);
@@ -921,15 +912,7 @@ pub fn write_preview(
     histograms: &HistogramSet,
 ) -> Result<()> {
     let spec = &prepared.spec;
-    let settings = ReconSettings {
-        layout: &prepared.layout,
-        scene: &prepared.scene,
-        bins: spec.bins,
-        pulses_per_pattern: spec.pulses_per_pattern,
-        saturation_counts: Some(prepared.scene.detector.saturation_counts_per_bin),
-        method: spec.method,
-        max_slices: MAX_SLICES,
-    };
+    let settings = recon_settings(&prepared.layout, &prepared.scene, spec, spec.method);
     let results = reconstruct(&settings, patterns, histograms);
     let n = spec.image_size;
     let cover = prepared.layout.pixel_cover(n, 4);

@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{request, run};
+use common::{assert_saturation_accounted, request, run};
 use r3dcgi::imaging::layout::LayoutSpec;
 use r3dcgi::run::{simulate, Summary};
 use std::path::Path;
@@ -69,18 +69,7 @@ fn a_saturated_detector_drops_the_saturated_patterns() {
     let mut req = request(&scene, LayoutSpec::retina(8, 40, 25.0), 0.5, 1, &out);
     req.pulses_per_pattern = 100;
     let summary = run(&req);
-    assert!(!summary.slices.is_empty());
-    let s = &summary.slices[0];
-    assert!(s.patterns_saturated > 0, "{s:?}");
-    assert_eq!(s.patterns_saturated + s.patterns_used, summary.patterns);
-    if s.patterns_used < 2 {
-        assert!(
-            s.empty
-                && s.empty_reason
-                    .as_deref()
-                    .is_some_and(|r| r.contains("saturated"))
-        );
-    }
+    assert_saturation_accounted(&summary);
     assert_all_finite(&out, &summary);
 }
 

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{request, run};
+use common::{assert_saturation_accounted, request, run};
 use r3dcgi::imaging::layout::{Layout, LayoutSpec};
 use r3dcgi::imaging::metrics::image_metrics;
 use r3dcgi::imaging::patterns::PatternSet;
@@ -213,18 +213,7 @@ fn a_saturated_detector_drops_the_same_patterns_for_every_method() {
         req.pulses_per_pattern = 100;
         req.method = method;
         let summary = run(&req);
-        assert!(!summary.slices.is_empty());
-        let s = &summary.slices[0];
-        assert!(s.patterns_saturated > 0, "{s:?}");
-        assert_eq!(s.patterns_saturated + s.patterns_used, summary.patterns);
-        if s.patterns_used < 2 {
-            assert!(
-                s.empty
-                    && s.empty_reason
-                        .as_deref()
-                        .is_some_and(|r| r.contains("saturated"))
-            );
-        }
+        assert_saturation_accounted(&summary);
         assert_sane(&out, &summary);
         assert_solver_sane(&out, &spec, &scene, 100, method);
     }

@@ -11,11 +11,11 @@
 use crate::error::{Error, Result};
 use crate::imaging::layout::LayoutSpec;
 use crate::imaging::patterns::PatternFamily;
-use crate::imaging::recon::{Method, ReconSettings};
+use crate::imaging::recon::Method;
 use crate::run::{
-    read_folder, reconstruct_folder_with, reconstruct_with_stop, simulate, Backend, CglsStop,
-    SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE,
-    DEFAULT_REPETITION_RATE_HZ, MAX_SLICES,
+    read_folder, recon_settings, reconstruct_folder_with, reconstruct_with_stop, simulate, Backend,
+    CglsStop, SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE,
+    DEFAULT_REPETITION_RATE_HZ,
 };
 use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::SimTiming;
@@ -222,15 +222,8 @@ pub async fn peers(options: &PeersOptions, mut progress: impl FnMut(&str)) -> Re
             progress(&format!("{name}: {} with r3dcgi", method.as_str()));
             let target = options.out.join(name).join(method.as_str());
             reconstruct_folder_with(dir, Some(recon_method), stop, Some(&target))?;
-            let settings = ReconSettings {
-                layout: &folder.layout,
-                scene: &folder.scene,
-                bins: folder.spec.bins,
-                pulses_per_pattern: folder.spec.pulses_per_pattern,
-                saturation_counts: Some(folder.scene.detector.saturation_counts_per_bin),
-                method: recon_method,
-                max_slices: MAX_SLICES,
-            };
+            let settings =
+                recon_settings(&folder.layout, &folder.scene, &folder.spec, recon_method);
             let mut times = Vec::with_capacity(options.repeats);
             let mut slices = 0;
             for _ in 0..options.repeats {

@@ -12,9 +12,8 @@ use crate::error::{Error, Result};
 use crate::imaging::layout::LayoutSpec;
 use crate::imaging::metrics::image_metrics;
 use crate::imaging::patterns::PatternFamily;
-use crate::imaging::recon::{reconstruct, Method, ReconSettings};
+use crate::imaging::recon::{reconstruct, Method};
 use crate::imaging::truth::{matching_distance, truth_cells};
-use crate::run::MAX_SLICES;
 use r3dcgi_sim::Scene;
 use serde::Serialize;
 use std::path::Path;
@@ -117,15 +116,12 @@ pub async fn speed_error(
             let (prepared, patterns, histograms) =
                 (&data.prepared, &data.patterns, &data.histograms);
             for &method in &options.methods {
-                let settings = ReconSettings {
-                    layout: &prepared.layout,
-                    scene: &prepared.scene,
-                    bins: prepared.plan.bins,
-                    pulses_per_pattern: prepared.spec.pulses_per_pattern,
-                    saturation_counts: Some(prepared.scene.detector.saturation_counts_per_bin),
+                let settings = crate::run::recon_settings(
+                    &prepared.layout,
+                    &prepared.scene,
+                    &prepared.spec,
                     method,
-                    max_slices: MAX_SLICES,
-                };
+                );
                 let mut times = Vec::with_capacity(options.repeats);
                 let mut results = Vec::new();
                 for _ in 0..options.repeats {

@@ -30,7 +30,7 @@ use crate::imaging::recon::{
 };
 use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
 use crate::imaging::truth::{matching_distance, truth_cells};
-use crate::run::{self, Backend, PreparedRun, SimulateRequest, MAX_SLICES};
+use crate::run::{self, Backend, PreparedRun, SimulateRequest};
 use r3dcgi_drivers::{BinSettings, Dmd, DmdFrame};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
 use r3dcgi_sim::{Scene, SimTiming};
@@ -330,15 +330,7 @@ fn single_thread_pool() -> Result<rayon::ThreadPool> {
 }
 
 fn settings_for(prepared: &PreparedRun, method: Method) -> ReconSettings<'_> {
-    ReconSettings {
-        layout: &prepared.layout,
-        scene: &prepared.scene,
-        bins: prepared.plan.bins,
-        pulses_per_pattern: prepared.spec.pulses_per_pattern,
-        saturation_counts: Some(prepared.scene.detector.saturation_counts_per_bin),
-        method,
-        max_slices: MAX_SLICES,
-    }
+    run::recon_settings(&prepared.layout, &prepared.scene, &prepared.spec, method)
 }
 
 /// The paper's Table 4 cases over its 25 mm field (§3.3), on the paper scene's four depths.

@@ -381,6 +381,24 @@ pub fn reconstruct_planned(
     patterns: &PatternSet,
     histograms: &HistogramSet,
 ) -> Vec<SliceResult> {
+    reconstruct_planned_cgls(
+        settings,
+        plan,
+        patterns,
+        histograms,
+        &CglsOptions::default(),
+    )
+}
+
+/// [`reconstruct_planned`] with the given options for method `cgls` (e.g. a solve to
+/// convergence for a comparison with an exact least-squares solver); other methods ignore them.
+pub fn reconstruct_planned_cgls(
+    settings: &ReconSettings<'_>,
+    plan: &FramePlan,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+    cgls_options: &CglsOptions,
+) -> Vec<SliceResult> {
     let m = patterns.len().min(histograms.len());
     let n = patterns.cells();
     let windows: Vec<SliceWindow> = plan.slices.iter().map(|s| s.window.clone()).collect();
@@ -401,7 +419,11 @@ pub fn reconstruct_planned(
     let grid = (settings.method == Method::Tv && !groups.is_empty())
         .then(|| CellGrid::new(settings.layout, CellGrid::default_side(settings.layout)));
     for group in groups {
-        for (i, r) in reconstruct_group(settings, plan, patterns, &data, &group, grid.as_ref()) {
+        let solver = Solver {
+            grid: grid.as_ref(),
+            cgls: cgls_options,
+        };
+        for (i, r) in reconstruct_group(settings, plan, patterns, &data, &group, &solver) {
             results[i] = Some(r);
         }
     }
@@ -591,13 +613,20 @@ fn centred_count_sums<'a>(
 }
 
 /// Reconstructs the slices `group` (indices into `plan`), which all use the same patterns.
+/// What the iterative methods of one frame share: the TV grid map (built once per frame) and the
+/// CGLS options.
+struct Solver<'a> {
+    grid: Option<&'a CellGrid>,
+    cgls: &'a CglsOptions,
+}
+
 fn reconstruct_group(
     settings: &ReconSettings<'_>,
     plan: &FramePlan,
     patterns: &PatternSet,
     data: &[SliceData],
     group: &[usize],
-    grid: Option<&CellGrid>,
+    solver_setup: &Solver<'_>,
 ) -> Vec<(usize, SliceResult)> {
     let n = patterns.cells();
     let used = &data[group[0]].used;
@@ -720,10 +749,10 @@ fn reconstruct_group(
                 Method::Cgls | Method::Tv => {
                     let problem = CellProblem::new(patterns, used, &d.bucket, flat, k);
                     let solution = if settings.method == Method::Cgls {
-                        cgls(&problem, &CglsOptions::default())
+                        cgls(&problem, solver_setup.cgls)
                     } else {
                         let own;
-                        let grid = match grid {
+                        let grid = match solver_setup.grid {
                             Some(g) => g,
                             None => {
                                 own = CellGrid::new(

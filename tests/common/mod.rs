@@ -77,3 +77,21 @@ pub fn correlation(a: &[f64], b: &[f64]) -> f64 {
         sab / (saa * sbb).sqrt()
     }
 }
+
+/// The first slice of a run whose detector saturates: saturated patterns are counted and
+/// dropped, every pattern is either used or saturated, and a slice left with fewer than two
+/// patterns says that saturation emptied it.
+pub fn assert_saturation_accounted(summary: &Summary) {
+    assert!(!summary.slices.is_empty());
+    let s = &summary.slices[0];
+    assert!(s.patterns_saturated > 0, "{s:?}");
+    assert_eq!(s.patterns_saturated + s.patterns_used, summary.patterns);
+    if s.patterns_used < 2 {
+        assert!(
+            s.empty
+                && s.empty_reason
+                    .as_deref()
+                    .is_some_and(|r| r.contains("saturated"))
+        );
+    }
+}
