@@ -33,8 +33,8 @@ use r3dcgi_drivers::d4100::{D4100Options, D4100};
 use r3dcgi_drivers::{DeviceRole, Dmd, DmdFrame, DMD_COLS, DMD_ROWS};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions, USB_FAULTS};
 
+use super::args::{LayoutArgs, PatternsArg};
 use super::{runtime, until_interrupted, yes_no, CommonArgs, Failure, OnDevice, Report};
-use crate::{LayoutArgs, PatternsArg};
 
 const ROLE: DeviceRole = DeviceRole::Dmd;
 
@@ -648,7 +648,7 @@ mod tests {
     #[test]
     fn a_pattern_frame_is_the_run_frame() {
         let layout = LayoutArgs {
-            layout: crate::LayoutKind::Cartesian,
+            layout: crate::cli::args::LayoutKind::Cartesian,
             rings: None,
             sectors: None,
             fovea_radius_mm: None,

@@ -1,3 +1,8 @@
+//! The commands of the `r3dcgi` binary, one file each; [`args`] holds the flags several of them
+//! share and [`exit`] the exit codes. (This module is part of the binary, not of the library: the
+//! library returns typed errors, and only the binary turns them into `anyhow` chains and exit
+//! codes.)
+//!
 //! Bring-up commands: `r3dcgi dmd`, `r3dcgi pulser` and `r3dcgi detector` drive one device at a
 //! time, so a lab can bring a rig up device by device before the first run.
 //!
@@ -7,9 +12,18 @@
 //! one object for scripts), and a device failure ends it with exit code 1 and the device's own
 //! error kind and message; bad input ends it with exit code 2 and the name of what is wrong.
 
+pub mod args;
+pub mod bench;
 pub mod detector;
+pub mod devices;
 pub mod dmd;
+pub mod exit;
+pub mod layout;
+pub mod ptu;
 pub mod pulser;
+pub mod reconstruct;
+pub mod serve;
+pub mod simulate;
 
 use std::fmt;
 use std::process::ExitCode;
