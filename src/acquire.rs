@@ -618,29 +618,30 @@ mod tests {
     use super::*;
     use crate::imaging::layout::LayoutSpec;
     use crate::imaging::recon::Method;
+    use crate::run::RunRequest;
     use crate::run::{self, Backend, SimulateRequest};
-    use r3dcgi_drivers::BinSettings;
     use r3dcgi_sim::{Scene, SimTiming, SimWorld};
 
     fn request(family: PatternFamily) -> SimulateRequest {
         SimulateRequest {
-            scene: "pentagram".into(),
-            layout: LayoutSpec::cartesian(16, 16, 25.0),
-            sampling_ratio: 0.25,
-            seed: 11,
-            patterns: family,
-            method: Method::Gi,
-            pulses_per_pattern: 3,
-            repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
-            bins: BinSettings {
-                bin_width_s: run::DEFAULT_BIN_WIDTH_S,
+            run: RunRequest {
+                layout: LayoutSpec::cartesian(16, 16, 25.0),
+                sampling_ratio: 0.25,
+                seed: 11,
+                patterns: family,
+                method: Method::Gi,
+                pulses_per_pattern: 3,
+                repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
+                image_size: 32,
                 bins: run::DEFAULT_BINS,
-                offset_s: 0.0,
+                bin_width_ps: run::DEFAULT_BIN_WIDTH_S * 1e12,
+                offset_ns: 0.0,
+                pulse_energy_j: None,
+                inject: Vec::new(),
             },
-            image_size: 32,
+            scene: "pentagram".into(),
             timing: SimTiming::Fast,
             backend: Backend::Sim,
-            faults: Vec::new(),
             out: std::path::PathBuf::new(),
         }
     }
@@ -697,7 +698,7 @@ mod tests {
         let scene = Scene::builtin("pentagram").expect("scene");
         let mut req = request(PatternFamily::Bernoulli);
         req.backend = Backend::Emulated;
-        req.sampling_ratio = 0.05;
+        req.run.sampling_ratio = 0.05;
         let prepared = run::prepare(&req, scene).expect("prepare");
         let layout = &prepared.layout;
         let mut results = Vec::new();

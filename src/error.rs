@@ -33,6 +33,13 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
+    /// The rig of a run could not be opened (a device missing, an emulator that would not
+    /// start).
+    #[error("the rig could not be opened: {message}")]
+    Rig {
+        /// Which device, and why.
+        message: String,
+    },
     /// A run folder's content is inconsistent or unreadable.
     #[error("run folder {path}: {message}")]
     RunFolder {
@@ -52,6 +59,7 @@ impl Error {
             Error::Physics(e) => e.kind(),
             Error::Invalid { .. } => "invalid-input",
             Error::Io { .. } => "io",
+            Error::Rig { .. } => "rig-unavailable",
             Error::RunFolder { .. } => "run-folder",
         }
     }

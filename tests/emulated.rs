@@ -8,7 +8,6 @@ use common::request;
 use r3dcgi::acquire::RunStatus;
 use r3dcgi::imaging::layout::LayoutSpec;
 use r3dcgi::run::{simulate, Backend, Summary};
-use r3dcgi_sim::faults::Injection;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -22,10 +21,7 @@ fn run(backend: Backend, faults: &[&str], seed: u64, out: &Path) -> Summary {
         out,
     );
     req.backend = backend;
-    req.faults = faults
-        .iter()
-        .map(|f| f.parse::<Injection>().expect("fault"))
-        .collect();
+    req.run.inject = faults.iter().map(|f| (*f).to_owned()).collect();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -152,7 +148,7 @@ fn faults_need_the_emulated_backend() {
         1,
         dir.path(),
     );
-    req.faults = vec!["frame-crc@1".parse().expect("fault")];
+    req.run.inject = vec!["frame-crc@1".into()];
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

@@ -67,7 +67,7 @@ fn a_saturated_detector_drops_the_saturated_patterns() {
     let scene = scene_file(dir.path(), r#""saturation_counts_per_bin": 3"#, "");
     let out = dir.path().join("run");
     let mut req = request(&scene, LayoutSpec::retina(8, 40, 25.0), 0.5, 1, &out);
-    req.pulses_per_pattern = 100;
+    req.run.pulses_per_pattern = 100;
     let summary = run(&req);
     assert_saturation_accounted(&summary);
     assert_all_finite(&out, &summary);
@@ -169,7 +169,7 @@ fn bad_scenes_and_windows_are_clear_errors() {
         ))
         .expect_err("ratio");
     assert!(err.to_string().contains("sampling_ratio"));
-    bad_ratio.sampling_ratio = f64::NAN;
+    bad_ratio.run.sampling_ratio = f64::NAN;
     assert!(rt
         .block_on(simulate(
             &bad_ratio,

@@ -16,8 +16,8 @@ use r3dcgi::acquire::RunStatus;
 use r3dcgi::imaging::layout::{Layout, LayoutSpec};
 use r3dcgi::imaging::recon::Method;
 use r3dcgi::imaging::truth::truth_cells;
+use r3dcgi::run::RunRequest;
 use r3dcgi::run::{simulate, SimulateRequest};
-use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::{Scene, SimTiming};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -103,23 +103,24 @@ fn simulated_log_polar(rotation_deg: f64, scale: f64, seed: u64) -> Array2<f64> 
     std::fs::write(&scene_path, scene_json(rotation_deg, scale)).expect("write scene file");
     let out = dir.path().join("run");
     let req = SimulateRequest {
-        scene: scene_path.display().to_string(),
-        layout: layout_spec(),
-        sampling_ratio: SAMPLING_RATIO,
-        seed,
-        patterns: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
-        method: Method::Gi,
-        pulses_per_pattern: PULSES_PER_PATTERN,
-        repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
-        bins: BinSettings {
-            bin_width_s: 100e-12,
+        run: RunRequest {
+            layout: layout_spec(),
+            sampling_ratio: SAMPLING_RATIO,
+            seed,
+            patterns: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
+            method: Method::Gi,
+            pulses_per_pattern: PULSES_PER_PATTERN,
+            repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
+            image_size: 64,
             bins: 1024,
-            offset_s: 0.0,
+            bin_width_ps: 100e-12 * 1e12,
+            offset_ns: 0.0,
+            pulse_energy_j: None,
+            inject: Vec::new(),
         },
-        image_size: 64,
+        scene: scene_path.display().to_string(),
         timing: SimTiming::Fast,
         backend: r3dcgi::run::Backend::Sim,
-        faults: Vec::new(),
         out: out.clone(),
     };
     // A private runtime per run, so the shared reference can be built from inside any test.

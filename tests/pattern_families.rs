@@ -39,7 +39,7 @@ fn run_family(
     out: &Path,
 ) -> Summary {
     let mut req = request("pentagram", layout, sampling_ratio, 1, out);
-    req.patterns = family;
+    req.run.patterns = family;
     req.backend = backend;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -135,8 +135,8 @@ fn a_full_hadamard_pass_images_far_better_than_bernoulli_when_light_is_plenty() 
             1,
             dir.path(),
         );
-        req.patterns = family;
-        req.pulses_per_pattern = 100;
+        req.run.patterns = family;
+        req.run.pulses_per_pattern = 100;
         let s = common::run(&req);
         assert_eq!(s.status, RunStatus::Succeeded, "{family}");
         s.slices[0].snr_db.expect("pentagram has a truth")
@@ -327,8 +327,8 @@ fn every_family_and_method_gives_a_finite_snr_on_pentagram_retina() {
             for method in [Method::Gi, Method::Dgi] {
                 let dir = tempfile::tempdir().expect("tempdir");
                 let mut req = request("pentagram", retina_8x40(), sr, 1, dir.path());
-                req.patterns = family;
-                req.method = method;
+                req.run.patterns = family;
+                req.run.method = method;
                 let s = common::run(&req);
                 assert_eq!(s.status, RunStatus::Succeeded);
                 let snr = s.slices.first().and_then(|sl| sl.snr_db);

@@ -162,7 +162,7 @@ fn several_slices_a_noise_floor_and_saturated_patterns_match_too() {
         2,
         &dir,
     );
-    req.pulses_per_pattern = 100;
+    req.run.pulses_per_pattern = 100;
     let summary = run(&req);
     let s = summary.slices.first().expect("a slice");
     assert!(s.patterns_saturated > 0 && !s.empty, "{s:?}");

@@ -53,7 +53,7 @@ fn reconstruct_run(
 fn snr_table(scene: &str, spec: LayoutSpec, ratio: f64, seed: u64, pulses: u32) -> [f64; 4] {
     let dir = tempfile::tempdir().expect("tempdir");
     let mut req = request(scene, spec.clone(), ratio, seed, dir.path());
-    req.pulses_per_pattern = pulses;
+    req.run.pulses_per_pattern = pulses;
     let summary = run(&req);
     assert_eq!(summary.slices.len(), 1, "{:?}", summary.slices);
     let layout = spec.build().expect("layout");
@@ -170,7 +170,7 @@ fn a_single_pattern_is_an_empty_slice_for_every_method() {
             1,
             dir.path(),
         );
-        req.method = method;
+        req.run.method = method;
         let summary = run(&req);
         assert_eq!(summary.patterns, 1);
         for s in &summary.slices {
@@ -195,7 +195,7 @@ fn a_scene_with_no_return_has_no_slice_for_every_method() {
         std::fs::write(&scene, text).expect("write");
         let out = dir.path().join("run");
         let mut req = request(&scene, LayoutSpec::retina(8, 40, 25.0), 0.5, 1, &out);
-        req.method = method;
+        req.run.method = method;
         let summary = run(&req);
         assert!(summary.slices.is_empty(), "{:?}", summary.slices);
         assert!(out.join("depth.png").is_file());
@@ -210,8 +210,8 @@ fn a_saturated_detector_drops_the_same_patterns_for_every_method() {
         let out = dir.path().join("run");
         let spec = LayoutSpec::retina(8, 40, 25.0);
         let mut req = request(&scene, spec.clone(), 0.5, 1, &out);
-        req.pulses_per_pattern = 100;
-        req.method = method;
+        req.run.pulses_per_pattern = 100;
+        req.run.method = method;
         let summary = run(&req);
         assert_saturation_accounted(&summary);
         assert_sane(&out, &summary);
@@ -232,7 +232,7 @@ fn a_few_photons_per_pattern_give_finite_sensible_images() {
         let out = dir.path().join("run");
         let spec = LayoutSpec::retina(8, 40, 25.0);
         let mut req = request(&scene, spec.clone(), 1.0, 2, &out);
-        req.pulses_per_pattern = pulses;
+        req.run.pulses_per_pattern = pulses;
         run(&req);
         let counts: ndarray::Array2<u32> =
             ndarray_npy::read_npy(out.join("histograms.npy")).expect("histograms");

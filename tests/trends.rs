@@ -19,7 +19,7 @@ fn mean_snr(layout: &LayoutSpec, sampling_ratio: f64) -> f64 {
                 seed,
                 dir.path(),
             );
-            req.pulses_per_pattern = 100;
+            req.run.pulses_per_pattern = 100;
             let s = run(&req);
             assert_eq!(s.slices.len(), 1, "{:?}", s.slices);
             assert!((s.slices[0].depth_m - 6.0).abs() < 0.02);

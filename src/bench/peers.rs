@@ -14,10 +14,9 @@ use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
 use crate::run::{
     read_folder, recon_settings, reconstruct_folder_with, reconstruct_with_stop, simulate, Backend,
-    CglsStop, SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE,
+    CglsStop, RunRequest, SimulateRequest, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_IMAGE_SIZE,
     DEFAULT_REPETITION_RATE_HZ,
 };
-use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::SimTiming;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -260,23 +259,24 @@ pub async fn peers(options: &PeersOptions, mut progress: impl FnMut(&str)) -> Re
 
 fn simulate_request(options: &PeersOptions, case: &PeerCase, out: &Path) -> SimulateRequest {
     SimulateRequest {
-        scene: options.scene.clone(),
-        layout: case.layout.clone(),
-        sampling_ratio: case.sampling_ratio,
-        seed: options.seed,
-        patterns: PatternFamily::Bernoulli,
-        method: Method::Gi,
-        pulses_per_pattern: 1,
-        repetition_rate_hz: DEFAULT_REPETITION_RATE_HZ,
-        bins: BinSettings {
-            bin_width_s: DEFAULT_BIN_WIDTH_S,
+        run: RunRequest {
+            layout: case.layout.clone(),
+            sampling_ratio: case.sampling_ratio,
+            seed: options.seed,
+            patterns: PatternFamily::Bernoulli,
+            method: Method::Gi,
+            pulses_per_pattern: 1,
+            repetition_rate_hz: DEFAULT_REPETITION_RATE_HZ,
+            image_size: DEFAULT_IMAGE_SIZE,
             bins: DEFAULT_BINS,
-            offset_s: 0.0,
+            bin_width_ps: DEFAULT_BIN_WIDTH_S * 1e12,
+            offset_ns: 0.0,
+            pulse_energy_j: None,
+            inject: Vec::new(),
         },
-        image_size: DEFAULT_IMAGE_SIZE,
+        scene: options.scene.clone(),
         timing: SimTiming::Fast,
         backend: Backend::Sim,
-        faults: Vec::new(),
         out: out.to_path_buf(),
     }
 }

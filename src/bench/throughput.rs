@@ -30,8 +30,8 @@ use crate::imaging::recon::{
 };
 use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
 use crate::imaging::truth::{matching_distance, truth_cells};
-use crate::run::{self, Backend, PreparedRun, SimulateRequest};
-use r3dcgi_drivers::{BinSettings, Dmd, DmdFrame};
+use crate::run::{self, Backend, PreparedRun, RunRequest, SimulateRequest};
+use r3dcgi_drivers::{Dmd, DmdFrame};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::Serialize;
@@ -66,23 +66,24 @@ pub async fn acquire_in_memory(
     method: Method,
 ) -> Result<Acquired> {
     let req = SimulateRequest {
-        scene: scene_name.to_owned(),
-        layout,
-        sampling_ratio: ratio,
-        seed,
-        patterns,
-        method,
-        pulses_per_pattern: 1,
-        repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
-        bins: BinSettings {
-            bin_width_s: run::DEFAULT_BIN_WIDTH_S,
+        run: RunRequest {
+            layout,
+            sampling_ratio: ratio,
+            seed,
+            patterns,
+            method,
+            pulses_per_pattern: 1,
+            repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
+            image_size: run::DEFAULT_IMAGE_SIZE,
             bins: run::DEFAULT_BINS,
-            offset_s: 0.0,
+            bin_width_ps: run::DEFAULT_BIN_WIDTH_S * 1e12,
+            offset_ns: 0.0,
+            pulse_energy_j: None,
+            inject: Vec::new(),
         },
-        image_size: run::DEFAULT_IMAGE_SIZE,
+        scene: scene_name.to_owned(),
         timing: SimTiming::Fast,
         backend: Backend::Sim,
-        faults: Vec::new(),
         out: std::path::PathBuf::new(),
     };
     let prepared = run::prepare(&req, scene.clone())?;
@@ -103,7 +104,7 @@ pub async fn acquire_in_memory(
             format!("the simulated acquisition failed: {}", e.message),
         ));
     }
-    let histograms = run::histogram_set(&outcome.histograms, req.bins.bins as usize);
+    let histograms = run::histogram_set(&outcome.histograms, req.run.bins as usize);
     Ok(Acquired {
         prepared,
         patterns: outcome.patterns,

@@ -75,30 +75,9 @@ impl ConfigError {
     }
 }
 
-/// Which device implementations the daemon drives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum BackendChoice {
-    /// Simulated devices calling the physics directly (no hardware, no emission).
-    #[default]
-    Sim,
-    /// The real drivers against byte-level emulators of the D4100, the BNC 575 and the
-    /// histogram-frame detector.
-    Emulated,
-    /// The real drivers on the real devices named in `[devices]`.
-    Hardware,
-}
-
-impl BackendChoice {
-    /// The name used in the config, the API and run specs.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            BackendChoice::Sim => "sim",
-            BackendChoice::Emulated => "emulated",
-            BackendChoice::Hardware => "hardware",
-        }
-    }
-}
+/// Which device implementations the daemon drives: the run model's [`crate::run::Backend`]
+/// (`sim`, `emulated` or `hardware`), under the name the config has always used.
+pub use crate::run::Backend as BackendChoice;
 
 /// An access token; its `Debug` form is redacted so that logging a config never leaks it.
 #[derive(Clone, PartialEq, Eq, Deserialize)]

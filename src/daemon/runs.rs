@@ -8,7 +8,7 @@
 //! still make the rig safe. Histograms go to storage as they arrive; a run counts a pattern done
 //! only once its chunk is on disk.
 
-use super::config::{BackendChoice, Config};
+use super::config::Config;
 use super::events::RunEvents;
 use super::hardware::HardwareDevices;
 use super::metrics::Metrics;
@@ -17,10 +17,9 @@ use crate::acquire::{
 };
 use crate::imaging::patterns::PatternSet;
 use crate::imaging::recon::HistogramSet;
-use crate::run::{self, Backend, PreparedRun, SimulateRequest};
+use crate::run::{self, Backend, PreparedRun};
 use crate::storage::{self, Catalogue, ChunkWriter, RunRecord, RunState};
 use r3dcgi_drivers::{Histogram, Rig, SafetyReport};
-use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::Scene;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -72,10 +71,8 @@ pub enum StartError {
 pub struct RunPlan {
     /// The normalised request, as recorded.
     pub request: serde_json::Value,
-    /// The resolved run.
+    /// The resolved run (its faults and backend included).
     pub prepared: PreparedRun,
-    /// Faults for the emulated backend.
-    pub faults: Vec<Injection>,
     /// The client's idempotency key.
     pub idempotency_key: Option<String>,
 }
@@ -264,8 +261,8 @@ impl RunManager {
                 detector: Default::default(),
             })
         });
-        let hardware = (config.backend == BackendChoice::Hardware)
-            .then(|| HardwareDevices::start(&config.devices));
+        let hardware =
+            (config.backend == Backend::Hardware).then(|| HardwareDevices::start(&config.devices));
         let (shutting_down, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Inner {
@@ -467,18 +464,9 @@ impl RunManager {
         self.events(&id)
             .publish("state", state_payload(&view), false);
         let manager = self.clone();
-        let faults = plan.faults;
         tokio::spawn(async move {
             manager
-                .run_task(
-                    id,
-                    prepared,
-                    faults,
-                    control,
-                    live,
-                    writer,
-                    (safe_tx, done_tx),
-                )
+                .run_task(id, prepared, control, live, writer, (safe_tx, done_tx))
                 .await;
         });
         Ok(view)
@@ -489,7 +477,6 @@ impl RunManager {
         self,
         id: String,
         prepared: Arc<PreparedRun>,
-        faults: Vec<Injection>,
         control: Arc<RunControl>,
         live: Arc<LiveRun>,
         writer: ChunkWriter,
@@ -508,28 +495,20 @@ impl RunManager {
         self.publish_state(&id, &events, false);
         tracing::info!(run = %id, patterns = prepared.plan.patterns, "run started");
 
-        // The rig: built for this run on the simulated backends, the persistent one on hardware.
+        // The rig: built for this run on the simulated backends, proxies over the supervised
+        // devices on hardware (the one rig-opening place the command line uses too).
         let backend = self.inner.config.backend;
         let mut emulated = None;
-        let rig = match backend {
-            BackendChoice::Sim | BackendChoice::Emulated => {
-                let b = if backend == BackendChoice::Sim {
-                    Backend::Sim
-                } else {
-                    Backend::Emulated
-                };
-                match run::open_sim_rig(&prepared, b, &faults).await {
-                    Ok((rig, e)) => {
-                        emulated = e;
-                        Ok(Some(rig))
-                    }
-                    Err(e) => Err(e.to_string()),
-                }
+        let rig = match run::open_rig(&prepared, self.inner.hardware.as_ref()).await {
+            Ok(opened) => {
+                let (rig, e) = opened.into_parts();
+                emulated = e;
+                Ok(Some(rig))
             }
-            BackendChoice::Hardware => match &self.inner.hardware {
-                Some(hw) => hw.rig().map(Some),
-                None => Err("hardware backend without devices".to_owned()),
-            },
+            Err(e) => Err(match e {
+                crate::Error::Rig { message } => message,
+                other => other.to_string(),
+            }),
         };
         let rig = match rig {
             Ok(r) => r,
@@ -620,7 +599,7 @@ impl RunManager {
             }
         };
         // Simulated rigs (and their emulators) live for one run; the hardware rig stays.
-        if backend != BackendChoice::Hardware {
+        if backend != Backend::Hardware {
             let taken = self.inner.rig_slot.lock().await.take();
             drop(taken);
             drop(emulated);
@@ -1116,21 +1095,4 @@ fn load_scene_file(data_dir: &Path) -> Option<Scene> {
 pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
     run::materialize_chunks(dir).map_err(|e| e.to_string())?;
     run::reconstruct_folder(dir, None, None).map_err(|e| e.to_string())
-}
-
-/// Converts a simulate-style request into the plan of a run, as the API does.
-pub fn plan_from_request(
-    req: &SimulateRequest,
-    scene: Scene,
-    layout: crate::imaging::layout::Layout,
-    request: serde_json::Value,
-    idempotency_key: Option<String>,
-) -> Result<RunPlan, crate::Error> {
-    let prepared = run::prepare_built(req, scene, layout)?;
-    Ok(RunPlan {
-        request,
-        prepared,
-        faults: req.faults.clone(),
-        idempotency_key,
-    })
 }

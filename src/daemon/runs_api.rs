@@ -1,14 +1,14 @@
 //! REST v1 of runs, results, safety, the simulated scene and metrics.
 
-use super::config::BackendChoice;
+use super::config::Config;
 use super::events::{RunEvent, Subscription};
 use super::problem::{ApiError, FieldError, Problem};
-use super::runs::{plan_from_request, request_digest, RunView, SafetyStopReport, StartError};
+use super::runs::{request_digest, RunPlan, RunView, SafetyStopReport, StartError};
 use super::AppState;
-use crate::imaging::layout::LayoutSpec;
-use crate::imaging::patterns::PatternFamily;
-use crate::imaging::recon::Method;
-use crate::run::{Backend, SimulateRequest, DEFAULT_IMAGE_SIZE};
+use crate::run::{
+    checked_pulse_energy, prepare_run, Backend, InvalidField, ParsedRunRequest, PreparedRun,
+    RunLimits, RunSetup,
+};
 use crate::storage::{self, RunState};
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
@@ -16,8 +16,6 @@ use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use r3dcgi_drivers::BinSettings;
-use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::Scene;
 use serde::{Deserialize, Serialize};
 use std::convert::Infallible;
@@ -31,56 +29,7 @@ pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
 /// Most runs one `GET /v1/runs` returns.
 pub const MAX_LIST_LIMIT: usize = 1000;
 
-/// The body of `POST /v1/runs`. Every field but `layout` has a default.
-#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
-pub struct RunRequest {
-    /// `{"kind": "retina", "rings": 8, "sectors": 40, "max_radius_mm": 25}` or `{"kind":
-    /// "cartesian", "cols": 64, "rows": 64}` (as in `r3dcgi simulate`).
-    #[schema(value_type = Object)]
-    pub layout: serde_json::Value,
-    /// Patterns per cell (default 0.5).
-    pub sampling_ratio: Option<f64>,
-    /// Pattern seed; the simulator's noise seed derives from it (default 1).
-    pub seed: Option<u64>,
-    /// Pattern family: `bernoulli`, `complementary` (each Bernoulli pattern followed by its
-    /// complement) or `hadamard` (Walsh-Hadamard rows in sequency order); default `bernoulli`.
-    pub patterns: Option<String>,
-    /// Laser pulses per pattern (default 1).
-    pub pulses_per_pattern: Option<u32>,
-    /// Pulse repetition rate in a burst, Hz (default 10000).
-    pub repetition_rate_hz: Option<f64>,
-    /// Energy per pulse, J (default: the simulated scene's laser; on hardware, the operator's
-    /// declaration, checked against the limit).
-    pub pulse_energy_j: Option<f64>,
-    /// Histogram bins (default 1024).
-    pub bins: Option<u32>,
-    /// Bin width, ps (default 100).
-    pub bin_width_ps: Option<f64>,
-    /// Start of bin 0 after the pulse, ns (default 0).
-    pub offset_ns: Option<f64>,
-    /// `gi`, `dgi`, `cgls` or `tv` (default `gi`).
-    pub method: Option<String>,
-    /// Side of the slice images (default 64).
-    pub image_size: Option<usize>,
-    /// Faults for the emulated backend, `FAULT@PATTERN`.
-    pub inject: Option<Vec<String>>,
-}
-
-const REQUEST_FIELDS: &[&str] = &[
-    "layout",
-    "sampling_ratio",
-    "seed",
-    "patterns",
-    "pulses_per_pattern",
-    "repetition_rate_hz",
-    "pulse_energy_j",
-    "bins",
-    "bin_width_ps",
-    "offset_ns",
-    "method",
-    "image_size",
-    "inject",
-];
+pub use crate::run::RunRequest;
 
 /// `202` answer to a new run.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -124,268 +73,171 @@ fn field(field: &str, message: impl Into<String>) -> FieldError {
     }
 }
 
-fn get<T: serde::de::DeserializeOwned>(
-    obj: &serde_json::Map<String, serde_json::Value>,
-    name: &str,
-    what: &str,
-    errors: &mut Vec<FieldError>,
-) -> Option<T> {
-    let v = obj.get(name)?;
-    if v.is_null() {
-        return None;
-    }
-    match serde_json::from_value::<T>(v.clone()) {
-        Ok(t) => Some(t),
-        Err(e) => {
-            errors.push(field(name, format!("expected {what}: {e}")));
-            None
+fn field_errors(errors: Vec<InvalidField>) -> Vec<FieldError> {
+    errors
+        .into_iter()
+        .map(|e| FieldError {
+            field: e.field,
+            message: e.message,
+        })
+        .collect()
+}
+
+/// The body of `POST /v1/runs`, extracted as a typed [`RunRequest`]: `application/json` or 415,
+/// JSON or 400, then serde with the request's defaults and its refusal of unknown fields. A
+/// field that does not deserialise is not answered at once: it is kept with the others, so the
+/// 422 names every wrong field of the body in one answer, the value checks included.
+#[derive(Debug)]
+pub struct RunRequestBody(pub ParsedRunRequest);
+
+impl<S: Send + Sync> axum::extract::FromRequest<S> for RunRequestBody {
+    type Rejection = ApiError;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
+        let content_type = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_owned();
+        let essence = content_type
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        if essence != "application/json" {
+            return Err(ApiError::UnsupportedMediaType {
+                content_type: if content_type.is_empty() {
+                    "(none)".into()
+                } else {
+                    content_type
+                },
+            });
         }
+        let body = Bytes::from_request(req, state)
+            .await
+            .map_err(|e| ApiError::MalformedBody {
+                message: e.body_text(),
+            })?;
+        let value: serde_json::Value =
+            serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
+                message: e.to_string(),
+            })?;
+        if !value.is_object() {
+            return Err(ApiError::MalformedBody {
+                message: "expected an object".into(),
+            });
+        }
+        Ok(Self(RunRequest::from_json(&value)))
     }
 }
 
-/// Parses and validates a run request; every invalid field gets its own entry.
-/// A request that passed validation.
+/// The limits of the config, as a run request is checked against them.
+pub fn run_limits(config: &Config) -> RunLimits {
+    RunLimits {
+        max_repetition_rate_hz: config
+            .laser
+            .max_repetition_rate_hz
+            .min(crate::run::MAX_REPETITION_RATE_HZ),
+        max_pulses_per_pattern: Some(config.laser.max_pulses_per_pattern),
+        max_pulse_energy_j: Some(config.laser.max_pulse_energy_j),
+        max_cells: Some(config.layouts.max_cells),
+    }
+}
+
+/// What a run is measured with on this daemon: its backend, and the simulator's scene or, on
+/// hardware, no scene at all (only the instrument the reconstruction assumes).
+pub fn run_setup(state: &AppState) -> RunSetup {
+    let config = state.config();
+    let scene = match config.backend {
+        Backend::Sim | Backend::Emulated => (*state.runs().scene()).clone(),
+        Backend::Hardware => hardware_instrument_scene(),
+    };
+    RunSetup {
+        backend: config.backend,
+        scene,
+        timing: config.sim_timing,
+        limits: run_limits(config),
+    }
+}
+
+/// The instrument of a hardware run, as a scene without targets (nothing in front of a real
+/// rig is known to the daemon, so there is no truth to compare with).
+fn hardware_instrument_scene() -> Scene {
+    Scene {
+        name: String::new(),
+        targets: Vec::new(),
+        laser: Default::default(),
+        receiver: Default::default(),
+        detector: Default::default(),
+    }
+}
+
+/// A run request checked and resolved: the prepared run and the request as recorded (with the
+/// pulse energy the run uses filled in).
 struct ParsedRequest {
-    req: SimulateRequest,
-    scene: Scene,
-    layout: crate::imaging::layout::Layout,
+    prepared: PreparedRun,
     normalised: serde_json::Value,
 }
 
 fn parse_request(
     state: &AppState,
-    body: &serde_json::Value,
+    parsed: ParsedRunRequest,
 ) -> Result<ParsedRequest, Vec<FieldError>> {
-    let config = state.config();
-    let mut errors = Vec::new();
-    let Some(obj) = body.as_object() else {
-        return Err(vec![field("", "the body must be a JSON object")]);
-    };
-    for key in obj.keys() {
-        if !REQUEST_FIELDS.contains(&key.as_str()) {
-            errors.push(field(
-                key,
-                format!(
-                    "unknown field; the fields are {}",
-                    REQUEST_FIELDS.join(", ")
-                ),
-            ));
-        }
-    }
-    let layout: Option<LayoutSpec> = match obj.get("layout") {
-        None | Some(serde_json::Value::Null) => {
-            errors.push(field(
-                "layout",
-                "required, e.g. {\"kind\": \"retina\", \"rings\": 8, \"sectors\": 40, \"max_radius_mm\": 25}",
-            ));
-            None
-        }
-        Some(_) => get(
-            obj,
-            "layout",
-            "a retina or cartesian layout object",
-            &mut errors,
-        ),
-    };
-    let sampling_ratio: f64 = get(obj, "sampling_ratio", "a number", &mut errors).unwrap_or(0.5);
-    let seed: u64 = get(obj, "seed", "a non-negative integer", &mut errors).unwrap_or(1);
-    let patterns_name: Option<String> = get(obj, "patterns", "a string", &mut errors);
-    let patterns = match patterns_name.as_deref().map(str::parse::<PatternFamily>) {
-        None => Some(PatternFamily::Bernoulli),
-        Some(Ok(family)) => Some(family),
-        Some(Err(e)) => {
-            errors.push(field("patterns", e));
-            None
-        }
-    };
-    let pulses: u32 =
-        get(obj, "pulses_per_pattern", "a positive integer", &mut errors).unwrap_or(1);
-    let rate: f64 = get(obj, "repetition_rate_hz", "a number", &mut errors)
-        .unwrap_or(crate::run::DEFAULT_REPETITION_RATE_HZ);
-    let energy: Option<f64> = get(obj, "pulse_energy_j", "a number", &mut errors);
-    let bins: u32 =
-        get(obj, "bins", "a positive integer", &mut errors).unwrap_or(crate::run::DEFAULT_BINS);
-    let width_ps: f64 = get(obj, "bin_width_ps", "a number", &mut errors)
-        .unwrap_or(crate::run::DEFAULT_BIN_WIDTH_S * 1e12);
-    let offset_ns: f64 = get(obj, "offset_ns", "a number", &mut errors).unwrap_or(0.0);
-    let method_name: String =
-        get(obj, "method", "a string", &mut errors).unwrap_or_else(|| "gi".to_owned());
-    let method = match method_name.parse::<Method>() {
-        Ok(method) => Some(method),
-        Err(e) => {
-            errors.push(field("method", e));
-            None
-        }
-    };
-    let image_size: usize =
-        get(obj, "image_size", "a positive integer", &mut errors).unwrap_or(DEFAULT_IMAGE_SIZE);
-    let inject: Vec<String> = get(
-        obj,
-        "inject",
-        "a list of FAULT@PATTERN strings",
-        &mut errors,
-    )
-    .unwrap_or_default();
-    let mut faults = Vec::new();
-    for (i, f) in inject.iter().enumerate() {
-        match f.parse::<Injection>() {
-            Ok(inj) => faults.push(inj),
-            Err(e) => errors.push(field(&format!("inject[{i}]"), e.to_string())),
-        }
-    }
-    let misplaced = faults.iter().find(|f: &&Injection| {
-        if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
-            config.backend != BackendChoice::Sim
-        } else {
-            config.backend != BackendChoice::Emulated
-        }
-    });
-    if let Some(f) = misplaced {
-        errors.push(field(
-            "inject",
-            format!(
-                "{f} needs the {} backend; this daemon runs the {} backend",
-                if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
-                    "sim"
-                } else {
-                    "emulated"
-                },
-                config.backend.as_str()
-            ),
-        ));
-    }
-    // The laser limits, before anything moves.
-    let limits = &config.laser;
-    if pulses == 0 {
-        errors.push(field("pulses_per_pattern", "must be at least 1"));
-    } else if pulses > limits.max_pulses_per_pattern {
-        errors.push(field(
-            "pulses_per_pattern",
-            format!(
-                "{pulses} exceeds the limit laser.max_pulses_per_pattern = {}",
-                limits.max_pulses_per_pattern
-            ),
-        ));
-    }
-    if !(rate.is_finite() && rate > 0.0) {
-        errors.push(field("repetition_rate_hz", "must be a positive number"));
-    } else if rate > limits.max_repetition_rate_hz {
-        errors.push(field(
-            "repetition_rate_hz",
-            format!(
-                "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
-                limits.max_repetition_rate_hz
-            ),
-        ));
-    }
-    let mut scene = match config.backend {
-        BackendChoice::Sim | BackendChoice::Emulated => (*state.runs().scene()).clone(),
-        // On hardware the scene is unknown: the default instrument for the flat field.
-        BackendChoice::Hardware => Scene {
-            name: "hardware".into(),
-            targets: Vec::new(),
-            laser: Default::default(),
-            receiver: Default::default(),
-            detector: Default::default(),
-        },
-    };
-    if let Some(e) = energy {
-        if e.is_finite() && e > 0.0 {
-            scene.laser.pulse_energy_j = e;
-        } else {
-            errors.push(field("pulse_energy_j", "must be a positive number"));
-        }
-    }
-    let e = scene.laser.pulse_energy_j;
-    if e > limits.max_pulse_energy_j {
-        errors.push(field(
-            if energy.is_some() {
-                "pulse_energy_j"
-            } else {
-                "scene.laser.pulse_energy_j"
-            },
-            format!(
-                "{e} J exceeds the limit laser.max_pulse_energy_j = {} J",
-                limits.max_pulse_energy_j
-            ),
-        ));
-    }
-    let bin_settings = BinSettings {
-        bin_width_s: width_ps * 1e-12,
-        bins,
-        offset_s: offset_ns * 1e-9,
-    };
-    if let Err(e) = bin_settings.validate() {
-        errors.push(field("bins", e.to_string()));
-    }
-    let built = match layout {
-        Some(l) => match l.build() {
-            Ok(built) => {
-                if built.len() as u64 > u64::from(config.layouts.max_cells) {
-                    errors.push(field(
-                        "layout",
-                        format!(
-                            "{} cells exceed the limit layouts.max_cells = {}",
-                            built.len(),
-                            config.layouts.max_cells
-                        ),
-                    ));
-                }
-                Some((l, built))
-            }
+    let ParsedRunRequest {
+        request,
+        errors,
+        layout_given,
+    } = parsed;
+    let setup = run_setup(state);
+    let failed: Vec<String> = errors.iter().map(|e| e.field.clone()).collect();
+    let mut errors = errors;
+    let layout = if layout_given {
+        match request.build_layout(&setup.limits) {
+            Ok(l) => Some(l),
             Err(e) => {
-                errors.push(field(&format!("layout.{}", e.parameter), e.message));
+                errors.push(e);
                 None
             }
-        },
-        None => None,
+        }
+    } else {
+        None
     };
-    let (Some((layout, built)), Some(method), Some(patterns), true) =
-        (built, method, patterns, errors.is_empty())
-    else {
-        return Err(errors);
-    };
-    let normalised = serde_json::json!({
-        "layout": layout,
-        "sampling_ratio": sampling_ratio,
-        "seed": seed,
-        "patterns": patterns.as_str(),
-        "pulses_per_pattern": pulses,
-        "repetition_rate_hz": rate,
-        "pulse_energy_j": scene.laser.pulse_energy_j,
-        "bins": bins,
-        "bin_width_ps": width_ps,
-        "offset_ns": offset_ns,
-        "method": method.as_str(),
-        "image_size": image_size,
-        "inject": inject,
-    });
-    let req = SimulateRequest {
-        scene: scene.name.clone(),
-        layout,
-        sampling_ratio,
-        seed,
-        patterns,
-        method,
-        pulses_per_pattern: pulses,
-        repetition_rate_hz: rate,
-        bins: bin_settings,
-        image_size,
-        timing: config.sim_timing,
-        backend: if config.backend == BackendChoice::Emulated {
-            Backend::Emulated
-        } else {
-            Backend::Sim
-        },
-        faults,
-        out: std::path::PathBuf::new(),
-    };
-    Ok(ParsedRequest {
-        req,
-        scene,
-        layout: built,
-        normalised,
-    })
+    match layout {
+        Some(layout) if errors.is_empty() => {
+            let prepared = prepare_run(&request, setup, layout).map_err(field_errors)?;
+            let mut recorded = request;
+            recorded.pulse_energy_j = Some(prepared.scene.laser.pulse_energy_j);
+            let normalised = serde_json::to_value(&recorded)
+                .map_err(|e| vec![field("", format!("the request cannot be recorded: {e}"))])?;
+            Ok(ParsedRequest {
+                prepared,
+                normalised,
+            })
+        }
+        _ => {
+            // Something is wrong already: check what can still be checked, so one answer names
+            // every wrong field.
+            let skip: Vec<&str> = failed.iter().map(String::as_str).collect();
+            errors.extend(request.check_values(&setup.limits, &skip));
+            if !skip.contains(&"inject") {
+                if let Err(e) = request.faults(setup.backend) {
+                    errors.extend(e);
+                }
+            }
+            if !skip.contains(&"pulse_energy_j") {
+                if let Err(e) = checked_pulse_energy(
+                    setup.scene.laser.pulse_energy_j,
+                    request.pulse_energy_j,
+                    &setup.limits,
+                ) {
+                    errors.push(e);
+                }
+            }
+            Err(field_errors(errors))
+        }
+    }
 }
 
 fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
@@ -446,50 +298,19 @@ fn created(view_id: &str, state: &str) -> Response {
 pub async fn post_run(
     State(state): State<AppState>,
     headers: HeaderMap,
-    body: Bytes,
+    RunRequestBody(body): RunRequestBody,
 ) -> Result<Response, ApiError> {
-    let content_type = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_owned();
-    let essence = content_type
-        .split(';')
-        .next()
-        .unwrap_or("")
-        .trim()
-        .to_ascii_lowercase();
-    if essence != "application/json" {
-        return Err(ApiError::UnsupportedMediaType {
-            content_type: if content_type.is_empty() {
-                "(none)".into()
-            } else {
-                content_type
-            },
-        });
-    }
     let key = idempotency_key(&headers)?;
-    let value: serde_json::Value =
-        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
-            message: e.to_string(),
-        })?;
-    if !value.is_object() {
-        return Err(ApiError::MalformedBody {
-            message: "expected an object".into(),
-        });
-    }
     // Building a layout is tens of milliseconds of CPU: off the async threads.
     let parse_state = state.clone();
-    let parsed = tokio::task::spawn_blocking(move || parse_request(&parse_state, &value))
+    let parsed = tokio::task::spawn_blocking(move || parse_request(&parse_state, body))
         .await
         .map_err(|e| ApiError::Internal {
             message: format!("request validation panicked: {e}"),
         })?
         .map_err(|errors| ApiError::InvalidRequest { errors })?;
     let ParsedRequest {
-        req,
-        scene,
-        layout,
+        prepared,
         normalised,
     } = parsed;
     if let Some(k) = &key {
@@ -510,17 +331,11 @@ pub async fn post_run(
             });
         }
     }
-    let plan = plan_from_request(&req, scene, layout, normalised, key).map_err(|e| match e {
-        crate::Error::Invalid { field: f, message } => ApiError::InvalidRequest {
-            errors: vec![field(&f, message)],
-        },
-        crate::Error::Layout(e) => ApiError::InvalidRequest {
-            errors: vec![field(&format!("layout.{}", e.parameter), e.message)],
-        },
-        other => ApiError::InvalidRequest {
-            errors: vec![field("", other.to_string())],
-        },
-    })?;
+    let plan = RunPlan {
+        request: normalised,
+        prepared,
+        idempotency_key: key,
+    };
     match state.runs().start(plan).await {
         Ok(view) => Ok(created(&view.id, view.state.as_str())),
         Err(StartError::Busy { active }) => Err(ApiError::InstrumentBusy { active_run: active }),
@@ -971,7 +786,7 @@ pub async fn safety_stop(State(state): State<AppState>) -> Json<SafetyStopReport
 
 fn require_sim(state: &AppState) -> Result<(), ApiError> {
     match state.config().backend {
-        BackendChoice::Sim | BackendChoice::Emulated => Ok(()),
+        Backend::Sim | Backend::Emulated => Ok(()),
         b => Err(ApiError::NotSimulated {
             backend: b.as_str().into(),
         }),

@@ -1,5 +1,6 @@
-//! What a run is asked to do ([`SimulateRequest`], [`Backend`]), its validation, and the
-//! [`PreparedRun`] it resolves into.
+//! What a run is asked to do ([`RunRequest`], the same for every [`Backend`]), its validation,
+//! and the [`PreparedRun`] it resolves into; [`SimulateRequest`] wraps a request with the scene
+//! and the folder of a simulated run.
 
 use super::spec::{default_pulser, RunSpec};
 use super::{MAX_PATTERNS, MAX_REPETITION_RATE_HZ};
@@ -9,45 +10,427 @@ use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
 use r3dcgi_drivers::{BinSettings, PulserSettings};
-use r3dcgi_sim::faults::Injection;
+use r3dcgi_sim::faults::{Fault, Injection};
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
-/// A request to simulate a run.
+/// One run, the same for every backend: what `POST /v1/runs` takes as its body, and what
+/// `r3dcgi simulate` and `r3dcgi acquire` build from their flags. Every field but `layout` has a
+/// default; unknown fields are refused, so a typo cannot silently fall back to a default.
+///
+/// Which devices measure the run (and, on the simulator, which scene they see) is not part of
+/// the request: that is the rig's business (the backend's), so the same request means the same
+/// run on the simulator, the emulators and the real rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RunRequest {
+    /// `{"kind": "retina", "rings": 8, "sectors": 40, "max_radius_mm": 25}` or `{"kind":
+    /// "cartesian", "cols": 64, "rows": 64}` (as in `r3dcgi simulate`).
+    #[schema(value_type = Object)]
+    pub layout: LayoutSpec,
+    /// Patterns per cell (default 0.5).
+    #[serde(default = "default_sampling_ratio")]
+    pub sampling_ratio: f64,
+    /// Pattern seed; the simulator's noise seed derives from it (default 1).
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Pattern family: `bernoulli`, `complementary` (each Bernoulli pattern followed by its
+    /// complement) or `hadamard` (Walsh-Hadamard rows in sequency order); default `bernoulli`.
+    #[serde(default)]
+    #[schema(value_type = String)]
+    pub patterns: PatternFamily,
+    /// `gi`, `dgi`, `cgls` or `tv` (default `gi`).
+    #[serde(default)]
+    #[schema(value_type = String)]
+    pub method: Method,
+    /// Laser pulses per pattern (default 1).
+    #[serde(default = "default_pulses")]
+    pub pulses_per_pattern: u32,
+    /// Pulse repetition rate in a burst, Hz (default 10000).
+    #[serde(default = "default_rate")]
+    pub repetition_rate_hz: f64,
+    /// Energy per pulse, J (default: the instrument's laser; on hardware, the operator's
+    /// declaration, checked against the limit).
+    #[serde(default)]
+    pub pulse_energy_j: Option<f64>,
+    /// Histogram bins (default 1024).
+    #[serde(default = "default_bin_count")]
+    pub bins: u32,
+    /// Bin width, ps (default 100).
+    #[serde(default = "default_bin_width_ps")]
+    pub bin_width_ps: f64,
+    /// Start of bin 0 after the pulse, ns (default 0).
+    #[serde(default)]
+    pub offset_ns: f64,
+    /// Side of the slice images (default 64).
+    #[serde(default = "default_image_size")]
+    pub image_size: usize,
+    /// Faults injected into the simulated (`engine-panic`) or emulated devices,
+    /// `FAULT@PATTERN`.
+    #[serde(default)]
+    pub inject: Vec<String>,
+}
+
+fn default_sampling_ratio() -> f64 {
+    0.5
+}
+fn default_seed() -> u64 {
+    1
+}
+fn default_pulses() -> u32 {
+    1
+}
+fn default_rate() -> f64 {
+    super::DEFAULT_REPETITION_RATE_HZ
+}
+fn default_bin_count() -> u32 {
+    super::DEFAULT_BINS
+}
+fn default_bin_width_ps() -> f64 {
+    super::DEFAULT_BIN_WIDTH_S * 1e12
+}
+fn default_image_size() -> usize {
+    super::DEFAULT_IMAGE_SIZE
+}
+
+/// A field of a request that is wrong, and why (the daemon answers these as problem+json
+/// `errors`; the command line prints the first).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InvalidField {
+    /// The field, dotted for nested ones (`layout.rings`, `inject[2]`).
+    pub field: String,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+impl InvalidField {
+    /// An invalid `field`.
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+impl From<InvalidField> for Error {
+    fn from(f: InvalidField) -> Self {
+        Error::Invalid {
+            field: f.field,
+            message: f.message,
+        }
+    }
+}
+
+/// The upper bounds a run is checked against before anything moves. The command line's
+/// `simulate` has no laser limits; the daemon and `acquire` take theirs from the config.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunLimits {
+    /// Highest pulse repetition rate, Hz.
+    pub max_repetition_rate_hz: f64,
+    /// Most laser pulses per DMD pattern, if limited (config `laser.max_pulses_per_pattern`).
+    pub max_pulses_per_pattern: Option<u32>,
+    /// Highest energy per pulse, J, if limited (config `laser.max_pulse_energy_j`).
+    pub max_pulse_energy_j: Option<f64>,
+    /// Most cells of a layout, if limited (config `layouts.max_cells`).
+    pub max_cells: Option<u32>,
+}
+
+impl Default for RunLimits {
+    fn default() -> Self {
+        Self {
+            max_repetition_rate_hz: MAX_REPETITION_RATE_HZ,
+            max_pulses_per_pattern: None,
+            max_pulse_energy_j: None,
+            max_cells: None,
+        }
+    }
+}
+
+/// A layout the request parser can stand in for a missing or unreadable one, so that the other
+/// fields are still checked and every error is reported in one answer.
+fn placeholder_layout() -> serde_json::Value {
+    serde_json::json!({"kind": "cartesian", "cols": 8, "rows": 8})
+}
+
+/// A request read from JSON as far as it could be: the fields that did not deserialise are
+/// reported in `errors` and hold their defaults in `request`.
+#[derive(Debug, Clone)]
+pub struct ParsedRunRequest {
+    /// The request, with defaults where a field was missing or invalid.
+    pub request: RunRequest,
+    /// Fields that did not deserialise (unknown fields, wrong types, unknown names).
+    pub errors: Vec<InvalidField>,
+    /// Whether `layout` is the caller's (false: missing or invalid, a placeholder stands in
+    /// and the layout checks are skipped).
+    pub layout_given: bool,
+}
+
+impl RunRequest {
+    /// A request for `layout` with every other field at its default.
+    pub fn new(layout: LayoutSpec) -> Self {
+        Self {
+            layout,
+            sampling_ratio: default_sampling_ratio(),
+            seed: default_seed(),
+            patterns: PatternFamily::default(),
+            method: Method::default(),
+            pulses_per_pattern: default_pulses(),
+            repetition_rate_hz: default_rate(),
+            pulse_energy_j: None,
+            bins: default_bin_count(),
+            bin_width_ps: default_bin_width_ps(),
+            offset_ns: 0.0,
+            image_size: default_image_size(),
+            inject: Vec::new(),
+        }
+    }
+
+    /// Deserialises a request body, reporting every field that does not deserialise (not just
+    /// the first, as serde alone would): the object is read whole, and if that fails each field
+    /// is read on its own against the defaults to find which ones are wrong.
+    pub fn from_json(value: &serde_json::Value) -> ParsedRunRequest {
+        let Some(obj) = value.as_object() else {
+            return ParsedRunRequest {
+                request: RunRequest::new(LayoutSpec::cartesian(8, 8, 25.0)),
+                errors: vec![InvalidField::new("", "the body must be a JSON object")],
+                layout_given: false,
+            };
+        };
+        if let Ok(request) = serde_json::from_value::<RunRequest>(value.clone()) {
+            return ParsedRunRequest {
+                request,
+                errors: Vec::new(),
+                layout_given: true,
+            };
+        }
+        let mut errors = Vec::new();
+        let mut good = serde_json::Map::new();
+        for (key, v) in obj {
+            let mut probe = serde_json::Map::new();
+            if key != "layout" {
+                probe.insert("layout".into(), placeholder_layout());
+            }
+            probe.insert(key.clone(), v.clone());
+            match serde_json::from_value::<RunRequest>(serde_json::Value::Object(probe)) {
+                Ok(_) => {
+                    good.insert(key.clone(), v.clone());
+                }
+                Err(e) => errors.push(InvalidField::new(key.as_str(), e.to_string())),
+            }
+        }
+        let layout_given = good.contains_key("layout");
+        if !obj.contains_key("layout") {
+            errors.push(InvalidField::new(
+                "layout",
+                "required, e.g. {\"kind\": \"retina\", \"rings\": 8, \"sectors\": 40, \"max_radius_mm\": 25}",
+            ));
+        }
+        if !layout_given {
+            good.insert("layout".into(), placeholder_layout());
+        }
+        let request = serde_json::from_value(serde_json::Value::Object(good))
+            .unwrap_or_else(|_| RunRequest::new(LayoutSpec::cartesian(8, 8, 25.0)));
+        ParsedRunRequest {
+            request,
+            errors,
+            layout_given,
+        }
+    }
+
+    /// The histogram time axis the request asks for.
+    pub fn bin_settings(&self) -> BinSettings {
+        BinSettings {
+            bin_width_s: self.bin_width_ps * 1e-12,
+            bins: self.bins,
+            offset_s: self.offset_ns * 1e-9,
+        }
+    }
+
+    /// The injected faults, parsed, and checked against the backend they act on.
+    pub fn faults(
+        &self,
+        backend: Backend,
+    ) -> std::result::Result<Vec<Injection>, Vec<InvalidField>> {
+        let mut errors = Vec::new();
+        let mut faults = Vec::new();
+        for (i, f) in self.inject.iter().enumerate() {
+            match f.parse::<Injection>() {
+                Ok(inj) => faults.push(inj),
+                Err(e) => errors.push(InvalidField::new(format!("inject[{i}]"), e.to_string())),
+            }
+        }
+        for f in &faults {
+            let needs = if f.fault == Fault::EnginePanic {
+                Backend::Sim
+            } else {
+                Backend::Emulated
+            };
+            if needs != backend {
+                errors.push(InvalidField::new(
+                    "inject",
+                    format!(
+                        "{f} needs the {0} backend (`--backend {0}`, config `backend = \"{0}\"`); \
+                         this run is on the {1} backend",
+                        needs.as_str(),
+                        backend.as_str()
+                    ),
+                ));
+                break;
+            }
+        }
+        if errors.is_empty() {
+            Ok(faults)
+        } else {
+            Err(errors)
+        }
+    }
+
+    /// Every check of the request's values that needs no layout: ranges, the limits, the time
+    /// axis. `skip` names fields that already failed to deserialise (not reported twice).
+    pub fn check_values(&self, limits: &RunLimits, skip: &[&str]) -> Vec<InvalidField> {
+        let mut errors = Vec::new();
+        if !(self.sampling_ratio.is_finite() && self.sampling_ratio > 0.0) {
+            errors.push(InvalidField::new(
+                "sampling_ratio",
+                format!("must be a positive number, got {}", self.sampling_ratio),
+            ));
+        }
+        if self.pulses_per_pattern == 0 {
+            errors.push(InvalidField::new(
+                "pulses_per_pattern",
+                "must be at least 1",
+            ));
+        } else if let Some(max) = limits.max_pulses_per_pattern {
+            if self.pulses_per_pattern > max {
+                errors.push(InvalidField::new(
+                    "pulses_per_pattern",
+                    format!(
+                        "{} exceeds the limit laser.max_pulses_per_pattern = {max}",
+                        self.pulses_per_pattern
+                    ),
+                ));
+            }
+        }
+        let rate = self.repetition_rate_hz;
+        if !(rate.is_finite() && rate > 0.0) {
+            errors.push(InvalidField::new(
+                "repetition_rate_hz",
+                "must be a positive number",
+            ));
+        } else if rate > limits.max_repetition_rate_hz {
+            errors.push(InvalidField::new(
+                "repetition_rate_hz",
+                format!(
+                    "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
+                    limits.max_repetition_rate_hz
+                ),
+            ));
+        }
+        if let Some(e) = self.pulse_energy_j {
+            if !(e.is_finite() && e > 0.0) {
+                errors.push(InvalidField::new(
+                    "pulse_energy_j",
+                    "must be a positive number",
+                ));
+            }
+        }
+        if !(8..=1024).contains(&self.image_size) {
+            errors.push(InvalidField::new(
+                "image_size",
+                format!("must be in 8..=1024, got {}", self.image_size),
+            ));
+        }
+        if let Err(e) = self.bin_settings().validate() {
+            errors.push(InvalidField::new("bins", e.to_string()));
+        }
+        errors.retain(|e| !skip.contains(&e.field.as_str()));
+        errors
+    }
+
+    /// The number of patterns the request asks of a layout with `cells` cells.
+    pub fn pattern_count(&self, cells: usize) -> std::result::Result<usize, InvalidField> {
+        let m = (self.sampling_ratio * cells as f64).round().max(1.0);
+        if m.is_nan() || m > MAX_PATTERNS as f64 {
+            return Err(InvalidField::new(
+                "sampling_ratio",
+                format!(
+                    "{} x {cells} cells asks for {m} patterns; at most {MAX_PATTERNS}",
+                    self.sampling_ratio
+                ),
+            ));
+        }
+        Ok(m as usize)
+    }
+
+    /// Builds the layout and checks it against the cell limit.
+    pub fn build_layout(&self, limits: &RunLimits) -> std::result::Result<Layout, InvalidField> {
+        let built = self
+            .layout
+            .build()
+            .map_err(|e| InvalidField::new(format!("layout.{}", e.parameter), e.message))?;
+        if let Some(max) = limits.max_cells {
+            if built.len() as u64 > u64::from(max) {
+                return Err(InvalidField::new(
+                    "layout",
+                    format!(
+                        "{} cells exceed the limit layouts.max_cells = {max}",
+                        built.len()
+                    ),
+                ));
+            }
+        }
+        Ok(built)
+    }
+}
+
+/// The pulse energy a run will use, checked against the laser limit: the request's declaration
+/// if it has one, else the energy of the instrument's laser. On hardware the instrument is the
+/// configured one, so a request that declares nothing is still checked against what the rig's
+/// laser is said to deliver.
+pub fn checked_pulse_energy(
+    instrument_pulse_energy_j: f64,
+    requested: Option<f64>,
+    limits: &RunLimits,
+) -> std::result::Result<f64, InvalidField> {
+    let e = requested.unwrap_or(instrument_pulse_energy_j);
+    let field = if requested.is_some() {
+        "pulse_energy_j"
+    } else {
+        "instrument.laser.pulse_energy_j"
+    };
+    if !(e.is_finite() && e > 0.0) {
+        return Err(InvalidField::new(field, "must be a positive number"));
+    }
+    if let Some(max) = limits.max_pulse_energy_j {
+        if e > max {
+            return Err(InvalidField::new(
+                field,
+                format!("{e} J exceeds the limit laser.max_pulse_energy_j = {max} J"),
+            ));
+        }
+    }
+    Ok(e)
+}
+
+/// A whole run on a simulated rig, as `r3dcgi simulate` asks for it: the run itself, the scene
+/// the simulated devices see, how they are reached, and the folder to write.
 #[derive(Debug, Clone)]
 pub struct SimulateRequest {
+    /// The run.
+    pub run: RunRequest,
     /// Built-in scene name or scene file.
     pub scene: String,
-    /// Layout.
-    pub layout: LayoutSpec,
-    /// Patterns per cell.
-    pub sampling_ratio: f64,
-    /// Pattern seed (noise seed derives from it).
-    pub seed: u64,
-    /// Which patterns the DMD projects.
-    pub patterns: PatternFamily,
-    /// Reconstruction method.
-    pub method: Method,
-    /// Laser pulses per pattern.
-    pub pulses_per_pattern: u32,
-    /// Pulse repetition rate inside a pattern's burst, Hz.
-    pub repetition_rate_hz: f64,
-    /// Histogram time axis.
-    pub bins: BinSettings,
-    /// Side of the slice images.
-    pub image_size: usize,
     /// Timing of the simulated devices.
     pub timing: SimTiming,
-    /// Which device backend the simulated scene is measured through.
+    /// Which device backend the simulated scene is measured through (`sim` or `emulated`).
     pub backend: Backend,
-    /// Faults to inject (emulated backend only).
-    pub faults: Vec<Injection>,
     /// Output folder.
     pub out: PathBuf,
 }
 
-/// How the simulated scene is measured.
+/// Which devices measure a run (the config's `backend`, `simulate --backend`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
@@ -58,6 +441,9 @@ pub enum Backend {
     /// (serial, on a pseudo-terminal) and the histogram-frame detector (serial, on a
     /// pseudo-terminal).
     Emulated,
+    /// The real drivers on the real devices named in the config's `[devices]`; no scene, no
+    /// truth.
+    Hardware,
 }
 
 impl Backend {
@@ -66,52 +452,9 @@ impl Backend {
         match self {
             Backend::Sim => "sim",
             Backend::Emulated => "emulated",
+            Backend::Hardware => "hardware",
         }
     }
-}
-
-fn validate_request(req: &SimulateRequest, cells: usize) -> Result<usize> {
-    if !(req.sampling_ratio.is_finite() && req.sampling_ratio > 0.0) {
-        return Err(Error::invalid(
-            "sampling_ratio",
-            format!("must be a positive number, got {}", req.sampling_ratio),
-        ));
-    }
-    let m = (req.sampling_ratio * cells as f64).round().max(1.0);
-    if m > MAX_PATTERNS as f64 {
-        return Err(Error::invalid(
-            "sampling_ratio",
-            format!(
-                "{} x {cells} cells asks for {m} patterns; at most {MAX_PATTERNS}",
-                req.sampling_ratio
-            ),
-        ));
-    }
-    if req.pulses_per_pattern == 0 {
-        return Err(Error::invalid("pulses_per_pattern", "must be at least 1"));
-    }
-    if !(req.repetition_rate_hz.is_finite()
-        && req.repetition_rate_hz > 0.0
-        && req.repetition_rate_hz <= MAX_REPETITION_RATE_HZ)
-    {
-        return Err(Error::invalid(
-            "repetition_rate_hz",
-            format!(
-                "must be a positive number up to {MAX_REPETITION_RATE_HZ} Hz, got {}",
-                req.repetition_rate_hz
-            ),
-        ));
-    }
-    if !(8..=1024).contains(&req.image_size) {
-        return Err(Error::invalid(
-            "image_size",
-            format!("must be in 8..=1024, got {}", req.image_size),
-        ));
-    }
-    req.bins
-        .validate()
-        .map_err(|e| Error::invalid("bins", e.to_string()))?;
-    Ok(m as usize)
 }
 
 /// Derives the detector-noise seed from the pattern seed, so one `--seed` repeats a whole run
@@ -120,60 +463,99 @@ pub fn noise_seed(seed: u64) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03
 }
 
+/// What a run is measured with, beyond its request.
+#[derive(Debug, Clone)]
+pub struct RunSetup {
+    /// Which devices measure it.
+    pub backend: Backend,
+    /// The simulated backends: the scene the devices see (its instrument sections describe the
+    /// instrument). Hardware: no targets, only the instrument the reconstruction assumes.
+    pub scene: Scene,
+    /// Timing of the simulated devices (recorded, unused on hardware).
+    pub timing: SimTiming,
+    /// The limits the request is checked against.
+    pub limits: RunLimits,
+}
+
 /// A run made ready to acquire: validated, resolved, with the spec it will be recorded under.
 #[derive(Debug)]
 pub struct PreparedRun {
     /// What `spec.json` will hold (the device descriptions are added once the rig is open).
     pub spec: RunSpec,
+    /// Which devices measure it.
+    pub backend: Backend,
     /// The built layout.
     pub layout: Layout,
     /// The scene (simulated backends) or the instrument description (hardware).
     pub scene: Scene,
+    /// Faults injected into the simulated or emulated devices.
+    pub faults: Vec<Injection>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
 }
 
-/// Validates `req` against `scene` and resolves everything a run needs.
+/// Validates `req` against `scene` and resolves everything a simulated run needs.
 pub fn prepare(req: &SimulateRequest, scene: Scene) -> Result<PreparedRun> {
-    let layout = req.layout.build()?;
+    let layout = req.run.build_layout(&RunLimits::default())?;
     prepare_built(req, scene, layout)
 }
 
-/// [`prepare`] with the layout already built from `req.layout` (building one takes tens of
+/// [`prepare`] with the layout already built from `req.run.layout` (building one takes tens of
 /// milliseconds; callers that built it to check it need not build it twice).
 pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Result<PreparedRun> {
-    let m = validate_request(req, layout.len())?;
-    if req.backend == Backend::Sim
-        && req
-            .faults
-            .iter()
-            .any(|f| f.fault != r3dcgi_sim::faults::Fault::EnginePanic)
-    {
-        return Err(Error::invalid(
-            "inject",
-            "faults other than engine-panic are injected into the emulators: use --backend emulated",
-        ));
+    let setup = RunSetup {
+        backend: req.backend,
+        scene,
+        timing: req.timing,
+        limits: RunLimits::default(),
+    };
+    prepare_run(&req.run, setup, layout).map_err(|mut errors| Error::from(errors.remove(0)))
+}
+
+/// Checks `req` for the rig of `setup` and resolves everything the run needs; every invalid
+/// field is reported (the first of them is never empty).
+pub fn prepare_run(
+    req: &RunRequest,
+    setup: RunSetup,
+    layout: Layout,
+) -> std::result::Result<PreparedRun, Vec<InvalidField>> {
+    let mut errors = req.check_values(&setup.limits, &[]);
+    let faults = req.faults(setup.backend).unwrap_or_else(|mut e| {
+        errors.append(&mut e);
+        Vec::new()
+    });
+    let m = req.pattern_count(layout.len()).unwrap_or_else(|e| {
+        errors.push(e);
+        0
+    });
+    let mut scene = setup.scene;
+    match checked_pulse_energy(
+        scene.laser.pulse_energy_j,
+        req.pulse_energy_j,
+        &setup.limits,
+    ) {
+        Ok(e) => scene.laser.pulse_energy_j = e,
+        Err(e) => errors.push(e),
     }
-    if req.backend == Backend::Emulated
-        && req
-            .faults
-            .iter()
-            .any(|f| f.fault == r3dcgi_sim::faults::Fault::EnginePanic)
-    {
-        return Err(Error::invalid(
-            "inject",
-            "engine-panic acts on the simulated devices: use --backend sim",
-        ));
+    if !errors.is_empty() {
+        return Err(errors);
     }
+    let bins = req.bin_settings();
     let pulser = PulserSettings {
         pulses_per_trigger: req.pulses_per_pattern,
         period_s: 1.0 / req.repetition_rate_hz,
         ..default_pulser()
     };
+    let hardware = setup.backend == Backend::Hardware;
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
-        backend: req.backend.as_str().into(),
-        scene_name: scene.name.clone(),
+        backend: setup.backend.as_str().into(),
+        // A hardware run measures whatever is in front of the rig: there is no scene to name.
+        scene_name: if hardware {
+            String::new()
+        } else {
+            scene.name.clone()
+        },
         scene: Some(scene.to_json()),
         layout: layout.resolved_spec(),
         sampling_ratio: req.sampling_ratio,
@@ -184,11 +566,11 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         method: req.method,
         pulses_per_pattern: req.pulses_per_pattern,
         pulser,
-        bins: req.bins,
+        bins,
         image_size: req.image_size,
-        timing: req.timing,
+        timing: setup.timing,
         devices: serde_json::Value::Null,
-        injected_faults: req.faults.iter().map(ToString::to_string).collect(),
+        injected_faults: faults.iter().map(ToString::to_string).collect(),
         daemon: None,
     };
     let plan = AcquisitionPlan {
@@ -196,12 +578,14 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         seed: req.seed,
         family: req.patterns,
         pulser,
-        bins: req.bins,
+        bins,
     };
     Ok(PreparedRun {
         spec,
+        backend: setup.backend,
         layout,
         scene,
+        faults,
         plan,
     })
 }

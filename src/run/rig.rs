@@ -1,7 +1,14 @@
-//! Opening a rig for a run: the simulated world of a prepared run, measured through the
-//! simulated devices or through the real drivers on the emulators.
+//! Opening a rig for a run, for every backend: the one place the command line (`simulate`,
+//! `acquire`) and the daemon get their devices from.
+//!
+//! * `sim`: the simulated world of the prepared run, measured by simulated devices that call
+//!   the physics directly.
+//! * `emulated`: the same world behind byte-level emulators, driven by the real drivers.
+//! * `hardware`: proxies over the supervised real devices ([`HardwareDevices`]), which open
+//!   each device from its selector with [`crate::rig_open`].
 
 use super::request::{Backend, PreparedRun};
+use crate::daemon::hardware::HardwareDevices;
 use crate::error::{Error, Result};
 use r3dcgi_drivers::{MirrorSet, Rig};
 use r3dcgi_sim::emulated::EmulatedRig;
@@ -59,6 +66,10 @@ pub async fn open_sim_rig(
             Ok((world.rig(), None))
         }
         Backend::Sim => Ok((world.rig(), None)),
+        Backend::Hardware => Err(Error::invalid(
+            "backend",
+            "a hardware run has no simulated world: open it with open_rig",
+        )),
         Backend::Emulated => {
             let mut e = EmulatedRig::start(&world, FaultPlan::new(faults))
                 .await
@@ -69,6 +80,49 @@ pub async fn open_sim_rig(
                 .take_rig()
                 .ok_or_else(|| Error::invalid("backend", "the emulated rig was already taken"))?;
             Ok((rig, Some(e)))
+        }
+    }
+}
+
+/// A run's rig, and what must live as long as it does (the emulators of the `emulated`
+/// backend run until this is dropped).
+pub struct OpenedRig {
+    /// The devices.
+    pub rig: Rig,
+    /// The emulators behind the rig, on the emulated backend.
+    emulators: Option<EmulatedRig>,
+}
+
+impl OpenedRig {
+    /// Splits the rig from what keeps it alive (the daemon keeps the rig in a shared slot and
+    /// the emulators beside it).
+    pub fn into_parts(self) -> (Rig, Option<EmulatedRig>) {
+        (self.rig, self.emulators)
+    }
+}
+
+/// Opens the rig of `prepared` for its backend: a simulated world built for the run on `sim`
+/// and `emulated`, proxies over `hardware`'s supervised devices on `hardware` (refused, naming
+/// every missing device, unless all are connected).
+pub async fn open_rig(
+    prepared: &PreparedRun,
+    hardware: Option<&HardwareDevices>,
+) -> Result<OpenedRig> {
+    match prepared.backend {
+        Backend::Sim | Backend::Emulated => {
+            let (rig, emulators) =
+                open_sim_rig(prepared, prepared.backend, &prepared.faults).await?;
+            Ok(OpenedRig { rig, emulators })
+        }
+        Backend::Hardware => {
+            let devices = hardware.ok_or_else(|| Error::Rig {
+                message: "the hardware backend has no configured devices".into(),
+            })?;
+            let rig = devices.rig().map_err(|message| Error::Rig { message })?;
+            Ok(OpenedRig {
+                rig,
+                emulators: None,
+            })
         }
     }
 }

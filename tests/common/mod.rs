@@ -2,8 +2,7 @@
 #![allow(dead_code)]
 
 use r3dcgi::imaging::layout::LayoutSpec;
-use r3dcgi::imaging::recon::Method;
-use r3dcgi::run::{simulate, SimulateRequest, Summary};
+use r3dcgi::run::{simulate, RunRequest, SimulateRequest, Summary};
 use r3dcgi_drivers::BinSettings;
 use r3dcgi_sim::SimTiming;
 use std::path::Path;
@@ -28,19 +27,15 @@ pub fn request(
     out: &Path,
 ) -> SimulateRequest {
     SimulateRequest {
+        run: RunRequest {
+            sampling_ratio,
+            seed,
+            image_size: 64,
+            ..RunRequest::new(layout)
+        },
         scene: scene.to_owned(),
-        layout,
-        sampling_ratio,
-        seed,
-        patterns: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
-        method: Method::Gi,
-        pulses_per_pattern: 1,
-        repetition_rate_hz: r3dcgi::run::DEFAULT_REPETITION_RATE_HZ,
-        bins: default_bins(),
-        image_size: 64,
         timing: SimTiming::Fast,
         backend: r3dcgi::run::Backend::Sim,
-        faults: Vec::new(),
         out: out.to_path_buf(),
     }
 }
