@@ -157,9 +157,90 @@ pub fn serial_baud(configured: Option<u32>, default: u32) -> Result<u32, String>
     }
 }
 
+/// Name of the lock file, in the daemon's data directory, that whoever drives the real rig
+/// holds: `r3dcgi serve` on the hardware backend for as long as it runs, `r3dcgi acquire` on
+/// hardware for its one run. One lock for the whole rig rather than one per device, because a
+/// run needs all three devices and a half-shared rig (the DMD with one process, the pulser with
+/// another) could emit with nobody owning the make-safe.
+pub const RIG_LOCK_FILE: &str = "rig.lock";
+
+/// The rig's lock (see [`RIG_LOCK_FILE`]), held until dropped. The lock is the operating
+/// system's advisory file lock, so a process that dies releases it without leaving a stale
+/// file behind to clean up.
+#[derive(Debug)]
+pub struct RigLock {
+    _file: std::fs::File,
+    path: std::path::PathBuf,
+}
+
+impl RigLock {
+    /// The lock file.
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+/// Takes the rig's lock in `data_dir` for `holder` (e.g. `r3dcgi serve`), or says who holds it.
+/// Never waits: a second process is refused at once, naming the holder the lock file records.
+pub fn lock_rig(data_dir: &std::path::Path, holder: &str) -> Result<RigLock, crate::Error> {
+    use std::io::{Read as _, Seek as _, Write as _};
+    std::fs::create_dir_all(data_dir).map_err(|e| crate::Error::io(data_dir, e))?;
+    let path = data_dir.join(RIG_LOCK_FILE);
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| crate::Error::io(&path, e))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut who = String::new();
+            let _ = file.read_to_string(&mut who);
+            let who = who.trim();
+            return Err(crate::Error::Rig {
+                message: format!(
+                    "the rig is in use: {} holds {} (stop it, or send the run to it over its API)",
+                    if who.is_empty() {
+                        "another process"
+                    } else {
+                        who
+                    },
+                    path.display()
+                ),
+            });
+        }
+        Err(std::fs::TryLockError::Error(e)) => return Err(crate::Error::io(&path, e)),
+    }
+    // Record the holder for whoever is refused next; the lock, not this text, is what counts.
+    let note = format!("{holder} (pid {})\n", std::process::id());
+    let recorded = file
+        .set_len(0)
+        .and_then(|()| file.rewind())
+        .and_then(|()| file.write_all(note.as_bytes()));
+    if let Err(e) = recorded {
+        tracing::warn!("{}: cannot record the holder: {e}", path.display());
+    }
+    Ok(RigLock { _file: file, path })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rig_lock_refuses_a_second_holder_and_names_the_first() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let first = lock_rig(dir.path(), "r3dcgi serve").expect("first lock");
+        let refused = lock_rig(dir.path(), "r3dcgi acquire").expect_err("held");
+        let message = refused.to_string();
+        assert!(message.contains("r3dcgi serve"), "{message}");
+        assert!(message.contains(RIG_LOCK_FILE), "{message}");
+        assert_eq!(refused.kind(), "rig-unavailable");
+        drop(first);
+        lock_rig(dir.path(), "r3dcgi acquire").expect("free again once released");
+    }
 
     #[test]
     fn only_the_d4100_usb_id_is_accepted() {

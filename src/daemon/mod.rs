@@ -33,6 +33,8 @@ pub struct AppState {
 
 #[derive(Debug)]
 struct Inner {
+    /// The rig's lock, held for the daemon's life on the hardware backend.
+    _rig_lock: Option<crate::rig_open::RigLock>,
     config: Config,
     started: Instant,
     runs: runs::RunManager,
@@ -44,18 +46,43 @@ impl AppState {
     /// directory, opens the catalogue (recovering runs a crashed process left) and, on the
     /// hardware backend, starts connecting the devices. Needs a tokio runtime.
     pub fn open(config: Config) -> Result<Self, DaemonError> {
+        Self::open_with_devices(config, None)
+    }
+
+    /// [`AppState::open`] with the hardware backend's devices already started, e.g. with the
+    /// D4100 reached through the emulator's USB transport in tests
+    /// ([`hardware::HardwareDevices::start_with_dmd_opener`]); `None` starts them from the
+    /// config's selectors as `open` does.
+    pub fn open_with_devices(
+        config: Config,
+        devices: Option<hardware::HardwareDevices>,
+    ) -> Result<Self, DaemonError> {
         std::fs::create_dir_all(&config.data_dir).map_err(|e| DaemonError::DataDir {
             path: config.data_dir.display().to_string(),
             message: e.to_string(),
         })?;
+        // The real devices have one owner: a second daemon, or `r3dcgi acquire`, is refused.
+        let rig_lock = if config.backend == BackendChoice::Hardware {
+            Some(
+                crate::rig_open::lock_rig(&config.data_dir, "r3dcgi serve").map_err(|e| {
+                    DaemonError::RigBusy {
+                        message: e.to_string(),
+                    }
+                })?,
+            )
+        } else {
+            None
+        };
         let metrics = Arc::new(metrics::Metrics::default());
-        let runs =
-            runs::RunManager::open(&config, metrics.clone()).map_err(|e| DaemonError::DataDir {
+        let runs = runs::RunManager::open_with_devices(&config, metrics.clone(), devices).map_err(
+            |e| DaemonError::DataDir {
                 path: config.data_dir.display().to_string(),
                 message: e.to_string(),
-            })?;
+            },
+        )?;
         Ok(Self {
             inner: Arc::new(Inner {
+                _rig_lock: rig_lock,
                 config,
                 started: Instant::now(),
                 runs,
@@ -99,6 +126,12 @@ pub enum DaemonError {
         /// What went wrong.
         message: String,
     },
+    /// Another process drives the real rig (its lock file is held).
+    #[error("{message}")]
+    RigBusy {
+        /// Who holds it, and where the lock is.
+        message: String,
+    },
     /// The listen address could not be bound.
     #[error("cannot listen on {addr}: {message}")]
     Bind {
@@ -121,6 +154,7 @@ impl DaemonError {
         match self {
             DaemonError::Config(e) => e.kind(),
             DaemonError::DataDir { .. } => "data-dir",
+            DaemonError::RigBusy { .. } => "rig-busy",
             DaemonError::Bind { .. } => "bind",
             DaemonError::Serve { .. } => "serve",
         }

@@ -107,6 +107,8 @@ pub struct RunView {
     pub first_pattern_unix_s: Option<f64>,
     /// Progress.
     pub progress: Progress,
+    /// The backend that measures (or measured) the run: `sim`, `emulated` or `hardware`.
+    pub backend: String,
     /// The request as posted (normalised).
     #[schema(value_type = Object)]
     pub request: serde_json::Value,
@@ -141,10 +143,27 @@ impl RunView {
                 total: rec.patterns_total,
                 eta_s,
             },
+            backend: rec
+                .summary
+                .as_ref()
+                .and_then(|s| s.get("backend"))
+                .and_then(|b| b.as_str())
+                .unwrap_or_default()
+                .to_owned(),
             request: rec.request.clone(),
             error: rec.error.clone(),
             summary: rec.summary.clone(),
         }
+    }
+
+    /// The view of a record of this daemon: a run without a summary yet (queued, running) is
+    /// measured by the configured backend.
+    pub fn of_daemon(rec: &RunRecord, backend: Backend) -> Self {
+        let mut view = Self::from_record(rec);
+        if view.backend.is_empty() {
+            view.backend = backend.as_str().to_owned();
+        }
+        view
     }
 }
 
@@ -226,6 +245,16 @@ impl RunManager {
     /// files), and starts the hardware supervisors when the backend is `hardware`. Needs a tokio
     /// runtime.
     pub fn open(config: &Config, metrics: Arc<Metrics>) -> Result<Self, storage::StorageError> {
+        Self::open_with_devices(config, metrics, None)
+    }
+
+    /// [`RunManager::open`] with the hardware devices given (`None`: started from the config's
+    /// selectors). Given devices are used on the hardware backend only.
+    pub fn open_with_devices(
+        config: &Config,
+        metrics: Arc<Metrics>,
+        devices: Option<HardwareDevices>,
+    ) -> Result<Self, storage::StorageError> {
         let runs_dir = config.data_dir.join("runs");
         std::fs::create_dir_all(&runs_dir).map_err(|e| storage::StorageError::Io {
             path: runs_dir.display().to_string(),
@@ -261,8 +290,8 @@ impl RunManager {
                 detector: Default::default(),
             })
         });
-        let hardware =
-            (config.backend == Backend::Hardware).then(|| HardwareDevices::start(&config.devices));
+        let hardware = (config.backend == Backend::Hardware)
+            .then(|| devices.unwrap_or_else(|| HardwareDevices::start(&config.devices)));
         let (shutting_down, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Inner {
@@ -368,7 +397,7 @@ impl RunManager {
             .inner
             .catalogue
             .get(id)?
-            .map(|r| RunView::from_record(&r)))
+            .map(|r| RunView::of_daemon(&r, self.inner.config.backend)))
     }
 
     /// A receiver that turns `true` when the daemon starts shutting down (event streams end).
@@ -460,7 +489,7 @@ impl RunManager {
             finished: done_rx,
             safe: safe_rx,
         }));
-        let view = RunView::from_record(&record);
+        let view = RunView::of_daemon(&record, self.inner.config.backend);
         self.events(&id)
             .publish("state", state_payload(&view), false);
         let manager = self.clone();

@@ -384,7 +384,10 @@ pub async fn list_runs(
         .list(limit, filter)
         .map_err(storage_error)?;
     Ok(Json(RunList {
-        runs: runs.iter().map(RunView::from_record).collect(),
+        runs: runs
+            .iter()
+            .map(|r| RunView::of_daemon(r, state.config().backend))
+            .collect(),
     }))
 }
 

@@ -338,7 +338,12 @@ fn reconstruct_and_write(
         // What the slice's estimate was divided by, so an independent implementation can check
         // the estimate without re-deriving the instrument's physics.
         write_f64(&out.join(format!("flat_{k}.npy")), &planned.flat)?;
-        write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
+        // A run without targets (hardware: nothing in front of a real rig is known) has no
+        // truth, so no truth files that would pretend to be one.
+        let has_truth = !scene.targets.is_empty();
+        if has_truth {
+            write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
+        }
         if let Some((p, q)) = layout.rings_sectors() {
             let lp = &r.cells[layout.fovea_cells()..];
             write_f32(
@@ -349,8 +354,10 @@ fn reconstruct_and_write(
             )?;
         }
         render::write_grey(&out.join(format!("slice_{k}.png")), &image, n)?;
-        let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
-        write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
+        if has_truth {
+            let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
+            write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
+        }
         let facts = SliceFacts {
             scale: planned.scale,
             saturation_counts: scene.detector.saturation_counts_per_bin,
