@@ -89,8 +89,14 @@ fn small_world(noise_seed: u64) -> (SimWorld, Layout) {
     let scene = Scene::load("pentagram").expect("built-in scene");
     let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
     let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let model =
-        ForwardModel::new(&scene, layout.projection(), &hints, bins()).expect("forward model");
+    let model = ForwardModel::new(
+        &scene,
+        &Default::default(),
+        layout.projection(),
+        &hints,
+        bins(),
+    )
+    .expect("forward model");
     (SimWorld::new(model, noise_seed, SimTiming::Fast), layout)
 }
 

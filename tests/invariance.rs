@@ -15,9 +15,9 @@ use ndarray::Array2;
 use r3dcgi::acquire::RunStatus;
 use r3dcgi::imaging::layout::{Layout, LayoutSpec};
 use r3dcgi::imaging::recon::Method;
-use r3dcgi::imaging::truth::truth_cells;
 use r3dcgi::run::{simulate, SimulateRequest};
 use r3dcgi_drivers::BinSettings;
+use r3dcgi_sim::truth::truth_cells;
 use r3dcgi_sim::{Scene, SimTiming};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -93,7 +93,15 @@ fn truth_log_polar(rotation_deg: f64, scale: f64) -> Array2<f64> {
         target.max_radius_from_axis_mm() < MAX_RADIUS_MM,
         "rotation {rotation_deg}, scale {scale}: the target leaves the field"
     );
-    periphery(&layout, &truth_cells(&layout, &scene, Some(DISTANCE_M)))
+    periphery(
+        &layout,
+        &truth_cells(
+            layout.mirror_sets(),
+            layout.projection(),
+            &scene,
+            Some(DISTANCE_M),
+        ),
+    )
 }
 
 /// Simulates a whole run of the placed rectangle and returns its reconstructed log-polar image.

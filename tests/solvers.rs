@@ -11,9 +11,10 @@ use r3dcgi::imaging::layout::{Layout, LayoutSpec};
 use r3dcgi::imaging::metrics::image_metrics;
 use r3dcgi::imaging::patterns::PatternSet;
 use r3dcgi::imaging::recon::{reconstruct, Method, ReconSettings, SliceResult};
+use r3dcgi::imaging::response::NominalResponse;
 use r3dcgi::imaging::solvers::{cgls, CellProblem, CglsOptions, ColumnScaling, StopReason};
-use r3dcgi::imaging::truth::{matching_distance, truth_cells};
 use r3dcgi::run::{read_raw, reconstruct_folder, Summary};
+use r3dcgi_sim::truth::{matching_distance, truth_cells};
 use r3dcgi_sim::Scene;
 use std::path::Path;
 
@@ -27,12 +28,13 @@ fn reconstruct_run(
     method: Method,
 ) -> Vec<(SliceResult, Option<f64>)> {
     let (patterns, histograms) = read_raw(dir, layout.len(), 1024).expect("run folder");
+    let nominal = NominalResponse::new(scene.instrument_or_default());
     let settings = ReconSettings {
         layout,
-        scene,
+        response: &nominal,
         bins: common::default_bins(),
         pulses_per_pattern: pulses,
-        saturation_counts: Some(scene.detector.saturation_counts_per_bin),
+        saturation_counts: Some(nominal.instrument.detector.saturation_counts_per_bin),
         method,
         max_slices: r3dcgi::run::MAX_SLICES,
     };
@@ -40,7 +42,7 @@ fn reconstruct_run(
         .into_iter()
         .map(|r| {
             let distance = matching_distance(scene, r.window.depth_m);
-            let truth = truth_cells(layout, scene, distance);
+            let truth = truth_cells(layout.mirror_sets(), layout.projection(), scene, distance);
             let snr = (r.empty_reason.is_none() && distance.is_some())
                 .then(|| image_metrics(&r.cells, &truth).snr_db)
                 .flatten();
@@ -532,13 +534,14 @@ fn timing_cartesian_64_at_half_sampling() {
         v[v.len() / 2]
     };
     let (patterns, h) = read_raw(dir.path(), layout.len(), 1024).expect("raw");
+    let nominal = NominalResponse::new(sc.instrument_or_default());
     for method in Method::ALL {
         let settings = ReconSettings {
             layout: &layout,
-            scene: &sc,
+            response: &nominal,
             bins: common::default_bins(),
             pulses_per_pattern: 1,
-            saturation_counts: Some(sc.detector.saturation_counts_per_bin),
+            saturation_counts: Some(nominal.instrument.detector.saturation_counts_per_bin),
             method,
             max_slices: r3dcgi::run::MAX_SLICES,
         };
@@ -560,11 +563,11 @@ fn timing_cartesian_64_at_half_sampling() {
     let w = r3dcgi::imaging::recon::detect_slices(
         &h,
         common::default_bins(),
-        r3dcgi_sim::physics::return_sigma_s(&sc),
+        &r3dcgi::imaging::recon::SliceSearch::new(nominal.instrument.return_sigma_s()),
         16,
     )[0]
     .clone();
-    let flat = r3dcgi::imaging::recon::flat_field(&layout, &sc, w.depth_m);
+    let flat = r3dcgi::imaging::recon::flat_field(&layout, &nominal.instrument, w.depth_m);
     let used: Vec<usize> = (0..h.len()).collect();
     let bucket: Vec<f64> = (0..h.len())
         .map(|i| {

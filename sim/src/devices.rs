@@ -347,7 +347,7 @@ impl SimWorld {
     /// saturation limit; `None` when that pattern is not being acquired.
     pub fn detector_end(&self, pattern: u64) -> Option<Histogram> {
         let mut w = self.lock();
-        let cap = w.model.scene().detector.saturation_counts_per_bin;
+        let cap = w.model.instrument().detector.saturation_counts_per_bin;
         match w.acquiring.take() {
             Some(a) if a.pattern == pattern => {
                 let (counts, saturated) = crate::physics::clip_at_saturation(&a.counts, cap);
@@ -534,7 +534,7 @@ impl BucketDetector for SimDetector {
     fn describe(&self) -> DeviceInfo {
         let w = self.world.lock();
         let b = w.model.bins();
-        let d = &w.model.scene().detector;
+        let d = &w.model.instrument().detector;
         DeviceInfo {
             role: DeviceRole::Detector,
             backend: "sim".into(),
@@ -620,7 +620,8 @@ mod tests {
             bins: 1024,
             offset_s: 0.0,
         };
-        let model = ForwardModel::new(&scene, projection, &cells, bins).expect("model");
+        let model = ForwardModel::new(&scene, &Default::default(), projection, &cells, bins)
+            .expect("model");
         (SimWorld::new(model, 7, SimTiming::Fast), cells)
     }
 
@@ -782,16 +783,23 @@ mod tests {
 
     #[tokio::test]
     async fn a_histogram_clips_when_read() {
-        let mut scene = Scene::builtin("pentagram").expect("scene");
-        scene.detector.saturation_counts_per_bin = 3;
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let mut instrument = r3dcgi_instrument::Instrument::default();
+        instrument.detector.saturation_counts_per_bin = 3;
         let (_, cells) = world();
         let bins = BinSettings {
             bin_width_s: 100e-12,
             bins: 1024,
             offset_s: 0.0,
         };
-        let model =
-            ForwardModel::new(&scene, Projection::fit_field(25.0), &cells, bins).expect("model");
+        let model = ForwardModel::new(
+            &scene,
+            &instrument,
+            Projection::fit_field(25.0),
+            &cells,
+            bins,
+        )
+        .expect("model");
         let world = SimWorld::new(model, 7, SimTiming::Fast);
         let mut frame = DmdFrame::dark();
         frame.light_set(&cells[0]);

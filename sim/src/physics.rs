@@ -10,76 +10,21 @@
 
 use crate::scene::{Scene, Target};
 use r3dcgi_drivers::{BinSettings, DmdFrame, MirrorSet, Projection, DMD_COLS, DMD_ROWS};
+use r3dcgi_instrument::Instrument;
 use rand::Rng;
 use rand_distr::{Distribution, Poisson};
-use std::f64::consts::PI;
 
-/// Planck constant, J s.
-pub const PLANCK_J_S: f64 = 6.626_070_15e-34;
-/// Speed of light in vacuum, m/s.
-pub const SPEED_OF_LIGHT_M_S: f64 = 299_792_458.0;
+/// The nominal optics live in the instrument crate (the reconstruction's nominal flat field
+/// uses them too, and the imaging core must not depend on the simulator); re-exported so
+/// simulator code reads them where it always did.
+pub use r3dcgi_instrument::optics::{
+    beam_density_per_mm2, beam_radius_mm, gaussian_fraction, lambertian_return, photons_per_pulse,
+    round_trip_s, PLANCK_J_S, SPEED_OF_LIGHT_M_S,
+};
+
 /// Half-width of the part of a Gaussian return that is modelled, in standard deviations; the
 /// tails beyond hold under 1e-9 of the pulse.
 pub const PROFILE_HALF_WIDTH_SIGMAS: f64 = 6.0;
-
-/// Photons in one pulse of energy `energy_j` at `wavelength_m`: `E lambda / (h c)`.
-pub fn photons_per_pulse(energy_j: f64, wavelength_m: f64) -> f64 {
-    energy_j * wavelength_m / (PLANCK_J_S * SPEED_OF_LIGHT_M_S)
-}
-
-/// Gaussian beam radius at distance `distance_m`, in mm.
-///
-/// The paper's `W(L_n)` in Eq. 4 is dimensionally wrong (it puts `c t_n / 2pi W0` in the square
-/// root); this is the corrected Gaussian-beam form `W0 sqrt(1 + (lambda L / (pi W0^2))^2)`.
-pub fn beam_radius_mm(waist_mm: f64, wavelength_m: f64, distance_m: f64) -> f64 {
-    let w0_m = waist_mm * 1e-3;
-    let z = wavelength_m * distance_m / (PI * w0_m * w0_m);
-    waist_mm * (1.0 + z * z).sqrt()
-}
-
-/// Fraction of the beam's power per mm^2 at radius `r_mm`: `2/(pi W^2) exp(-2 r^2/W^2)`.
-pub fn beam_density_per_mm2(r_mm: f64, w_mm: f64) -> f64 {
-    2.0 / (PI * w_mm * w_mm) * (-2.0 * r_mm * r_mm / (w_mm * w_mm)).exp()
-}
-
-/// Fraction of light on a Lambertian target of unit reflectivity at `distance_m` that reaches a
-/// receiver of diameter `aperture_mm`: `A_rx / (pi L^2)`.
-pub fn lambertian_return(aperture_mm: f64, distance_m: f64) -> f64 {
-    let r_m = aperture_mm * 0.5e-3;
-    PI * r_m * r_m / (PI * distance_m * distance_m)
-}
-
-/// Round-trip time to `distance_m`, s.
-pub fn round_trip_s(distance_m: f64) -> f64 {
-    2.0 * distance_m / SPEED_OF_LIGHT_M_S
-}
-
-/// Fraction of a Gaussian (mean `t0_s`, std `sigma_s`) inside `[a_s, b_s)`.
-pub fn gaussian_fraction(t0_s: f64, sigma_s: f64, a_s: f64, b_s: f64) -> f64 {
-    if sigma_s <= 0.0 {
-        return if t0_s >= a_s && t0_s < b_s { 1.0 } else { 0.0 };
-    }
-    let k = 1.0 / (sigma_s * std::f64::consts::SQRT_2);
-    0.5 * (libm::erf((b_s - t0_s) * k) - libm::erf((a_s - t0_s) * k))
-}
-
-/// Standard deviation of a return in time: the pulse and the detector's timing jitter, both
-/// Gaussian, add in quadrature.
-pub fn return_sigma_s(scene: &Scene) -> f64 {
-    let jitter_s = scene.detector.jitter_sigma_ps * 1e-12;
-    (scene.laser.pulse_sigma_s.powi(2) + jitter_s * jitter_s).sqrt()
-}
-
-/// Detected photons per pulse, per unit reflectivity and per mm^2 of lit target, at radius
-/// `r_mm` from the axis and distance `distance_m`: the flat-field factor a reconstruction divides
-/// by to estimate reflectivity.
-pub fn detected_per_mm2(scene: &Scene, r_mm: f64, distance_m: f64) -> f64 {
-    let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, distance_m);
-    photons_per_pulse(scene.laser.pulse_energy_j, scene.laser.wavelength_m)
-        * beam_density_per_mm2(r_mm, w)
-        * lambertian_return(scene.receiver.aperture_diameter_mm, distance_m)
-        * scene.detector.efficiency
-}
 
 /// The target seen at a target-plane point: the nearest one that reflects there (targets are
 /// opaque where they reflect), with its reflectivity.
@@ -165,6 +110,8 @@ pub struct ForwardModel {
     cells: Vec<MirrorSet>,
     projection: Projection,
     scene: Scene,
+    /// The true instrument: what generates the data (the reconstruction may assume another).
+    instrument: Instrument,
     background_per_bin: f64,
     saturation: u32,
     /// Bins any return can reach, ascending.
@@ -174,22 +121,27 @@ pub struct ForwardModel {
 }
 
 impl ForwardModel {
-    /// Precomputes the response of `scene` for cells `cells` (the mirror sets of the layout the
-    /// DMD will show; a hint that makes the per-pattern cost proportional to cells, not mirrors)
-    /// under `projection`, on the time axis `bins`.
+    /// Precomputes the response of `scene`'s targets seen through the *true* `instrument` for
+    /// cells `cells` (the mirror sets of the layout the DMD will show; a hint that makes the
+    /// per-pattern cost proportional to cells, not mirrors) under `projection`, on the time
+    /// axis `bins`. The scene's own instrument section is not used here: callers choose which
+    /// instrument is true.
     pub fn new(
         scene: &Scene,
+        instrument: &Instrument,
         projection: Projection,
         cells: &[MirrorSet],
         bins: BinSettings,
     ) -> Result<Self, PhysicsError> {
         bins.validate()
             .map_err(|e| PhysicsError::Bins(e.to_string()))?;
-        let sigma = return_sigma_s(scene);
+        let sigma = instrument.return_sigma_s();
         let mirror_area = projection.mirror_area_mm2();
         let mut targets: Vec<TargetResponse> = Vec::with_capacity(scene.targets.len());
         for (i, t) in scene.targets.iter().enumerate() {
-            let t0 = round_trip_s(t.distance_m);
+            // Detector time: the round trip plus the detector's time-zero delay, which shifts
+            // every return (and nothing else: the background is flat in time).
+            let t0 = instrument.return_time_s(t.distance_m);
             if t0 < bins.offset_s || t0 >= bins.window_end_s() {
                 return Err(PhysicsError::OutsideWindow {
                     target: i,
@@ -231,7 +183,7 @@ impl ForwardModel {
         }
         let mut per_cell: Vec<std::collections::BTreeMap<u32, f64>> =
             vec![Default::default(); scene.targets.len()];
-        for (row, col, target, w) in mirror_weights(scene, projection, mirror_area) {
+        for (row, col, target, w) in mirror_weights(scene, instrument, projection, mirror_area) {
             let c = owner[row * DMD_COLS + col];
             if c == u32::MAX {
                 targets[target]
@@ -264,10 +216,9 @@ impl ForwardModel {
             cells: cells.to_vec(),
             projection,
             scene: scene.clone(),
-            background_per_bin: (scene.detector.dark_count_rate_hz
-                + scene.detector.ambient_rate_hz)
-                * bins.bin_width_s,
-            saturation: scene.detector.saturation_counts_per_bin,
+            instrument: *instrument,
+            background_per_bin: instrument.background_rate_hz() * bins.bin_width_s,
+            saturation: instrument.detector.saturation_counts_per_bin,
             occupied,
         })
     }
@@ -280,6 +231,11 @@ impl ForwardModel {
     /// The scene the model was built for.
     pub fn scene(&self) -> &Scene {
         &self.scene
+    }
+
+    /// The true instrument the model was built with.
+    pub fn instrument(&self) -> &Instrument {
+        &self.instrument
     }
 
     /// Cells of the layout the model was built for.
@@ -336,9 +292,14 @@ impl ForwardModel {
             for c in partial {
                 for (r, col) in self.cells[c].mirrors() {
                     if frame.get(r, col) {
-                        if let Some((t, w)) =
-                            mirror_weight(&self.scene, self.projection, area, r, col)
-                        {
+                        if let Some((t, w)) = mirror_weight(
+                            &self.scene,
+                            &self.instrument,
+                            self.projection,
+                            area,
+                            r,
+                            col,
+                        ) {
                             ill.per_target[t] += w;
                         }
                     }
@@ -524,6 +485,7 @@ fn poisson<R: Rng + ?Sized>(mean: f64, rng: &mut R) -> u64 {
 /// Detected photons per pulse of one mirror, and which target returns them.
 fn mirror_weight(
     scene: &Scene,
+    instrument: &Instrument,
     projection: Projection,
     area: f64,
     row: usize,
@@ -531,7 +493,7 @@ fn mirror_weight(
 ) -> Option<(usize, f64)> {
     let (x, y) = projection.mirror_center_mm(row, col);
     let (t, rho) = visible_target_at(&scene.targets, x, y)?;
-    let w = detected_per_mm2(scene, x.hypot(y), scene.targets[t].distance_m) * area * rho;
+    let w = instrument.detected_per_mm2(x, y, scene.targets[t].distance_m) * area * rho;
     Some((t, w))
 }
 
@@ -539,6 +501,7 @@ fn mirror_weight(
 /// mirrors inside some target's bounding box are visited.
 fn mirror_weights(
     scene: &Scene,
+    instrument: &Instrument,
     projection: Projection,
     area: f64,
 ) -> Vec<(usize, usize, usize, f64)> {
@@ -558,7 +521,7 @@ fn mirror_weights(
                 if !visited.insert((r, c)) {
                     continue;
                 }
-                if let Some((ti, w)) = mirror_weight(scene, projection, area, r, c) {
+                if let Some((ti, w)) = mirror_weight(scene, instrument, projection, area, r, c) {
                     out.push((r, c, ti, w));
                 }
             }
@@ -590,40 +553,6 @@ pub fn clip_at_saturation(counts: &[u64], cap: u32) -> (Vec<u32>, bool) {
 mod tests {
     use super::*;
     use rand::SeedableRng;
-
-    #[test]
-    fn paper_distances_make_diffraction_negligible() {
-        let w = beam_radius_mm(25.0, 1550e-9, 9.0);
-        assert!((w - 25.0).abs() / 25.0 < 1e-4);
-        // At the Rayleigh range the radius grows by sqrt(2).
-        let zr = PI * 0.025f64.powi(2) / 1550e-9;
-        assert!((beam_radius_mm(25.0, 1550e-9, zr) / 25.0 - 2f64.sqrt()).abs() < 1e-12);
-    }
-
-    #[test]
-    fn beam_density_integrates_to_one() {
-        let w = 25.0;
-        let dr = 0.01;
-        let total: f64 = (0..20_000)
-            .map(|i| (i as f64 + 0.5) * dr)
-            .map(|r| beam_density_per_mm2(r, w) * 2.0 * PI * r * dr)
-            .sum();
-        assert!((total - 1.0).abs() < 1e-6, "{total}");
-    }
-
-    #[test]
-    fn photon_count_of_the_paper_pulse() {
-        let n = photons_per_pulse(1e-9, 1550e-9);
-        assert!((n - 7.803e9).abs() / n < 1e-3, "{n}");
-    }
-
-    #[test]
-    fn gaussian_fractions_sum_to_one() {
-        let s: f64 = (-100..100)
-            .map(|i| gaussian_fraction(0.0, 1.0, i as f64 * 0.1, (i + 1) as f64 * 0.1))
-            .sum();
-        assert!((s - 1.0).abs() < 1e-12);
-    }
 
     #[test]
     fn poisson_handles_edge_means() {
@@ -664,8 +593,8 @@ mod cost_tests {
             bins: 65536,
             offset_s: 0.0,
         };
-        let a = ForwardModel::new(&scene, p, &cells, small).expect("model");
-        let b = ForwardModel::new(&scene, p, &cells, large).expect("model");
+        let a = ForwardModel::new(&scene, &Instrument::default(), p, &cells, small).expect("model");
+        let b = ForwardModel::new(&scene, &Instrument::default(), p, &cells, large).expect("model");
         // More empty bins add no modelled bin; cells that see nothing are not in the sums.
         assert_eq!(a.occupied_bins(), b.occupied_bins());
         assert!(a.occupied_bins().len() < 200);
@@ -692,7 +621,7 @@ mod cost_tests {
             bins,
             offset_s: 0.0,
         };
-        ForwardModel::new(&scene, p, &cells, settings).expect("model")
+        ForwardModel::new(&scene, &Instrument::default(), p, &cells, settings).expect("model")
     }
 
     #[test]
@@ -802,8 +731,9 @@ mod cost_tests {
     #[test]
     fn saturation_clips_and_flags() {
         use rand::SeedableRng;
-        let mut scene = Scene::builtin("pentagram").expect("scene");
-        scene.detector.saturation_counts_per_bin = 3;
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let mut instrument = Instrument::default();
+        instrument.detector.saturation_counts_per_bin = 3;
         let p = Projection::fit_field(25.0);
         let cells = vec![block(374, 502, 20)];
         let bins = BinSettings {
@@ -811,12 +741,91 @@ mod cost_tests {
             bins: 1024,
             offset_s: 0.0,
         };
-        let model = ForwardModel::new(&scene, p, &cells, bins).expect("model");
+        let model = ForwardModel::new(&scene, &instrument, p, &cells, bins).expect("model");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let (counts, saturated) =
             model.sample_histogram(&model.illuminate_cells(&[1]), 100, &mut rng);
         assert!(saturated);
         assert_eq!(counts.iter().copied().max(), Some(3));
+    }
+
+    #[test]
+    fn a_time_offset_shifts_every_return_and_nothing_else() {
+        let scene = Scene::builtin("paper").expect("scene");
+        let p = Projection::fit_field(40.0);
+        let cells = vec![block(207, 335, 30), block(530, 658, 30)];
+        let bins = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let on_time = Instrument::default();
+        let late = Instrument {
+            time_offset_s: 0.4e-9,
+            ..on_time
+        };
+        let a = ForwardModel::new(&scene, &on_time, p, &cells, bins).expect("model");
+        let b = ForwardModel::new(&scene, &late, p, &cells, bins).expect("model");
+        let (ia, ib) = (a.illuminate_cells(&[0b11]), b.illuminate_cells(&[0b11]));
+        // The same light comes back, 0.4 ns (4 bins) later; the flat background stays.
+        assert_eq!(ia, ib);
+        assert_eq!(a.background_per_bin, b.background_per_bin);
+        let (ma, mb) = (a.mean_histogram(&ia, 50), b.mean_histogram(&ib, 50));
+        let peak = ma.iter().copied().fold(0.0, f64::max);
+        let bg = a.background_per_bin * 50.0;
+        assert!(peak > 10.0 * bg);
+        for bin in 0..1020 {
+            assert!(
+                (mb[bin + 4] - ma[bin]).abs() <= 1e-9 * peak,
+                "bin {bin}: {} vs {}",
+                mb[bin + 4],
+                ma[bin]
+            );
+        }
+        assert_eq!(mb[0], bg);
+        let first = |m: &ForwardModel| m.occupied_bins()[0];
+        assert_eq!(first(&b), first(&a) + 4);
+    }
+
+    #[test]
+    fn an_off_axis_beam_lights_cells_around_its_own_centre() {
+        let scene = Scene::from_json_str(
+            r#"{"targets": [{"shape": "rectangle", "width_mm": 120, "height_mm": 120,
+                "distance_m": 5, "reflectivity": 0.5}]}"#,
+            std::path::Path::new("."),
+            "wall",
+        )
+        .expect("scene");
+        let p = Projection::fit_field(25.0);
+        // A shift of exactly 45 mirror pitches (about 3 mm), so shifted cells sit on mirrors.
+        let k = 45u16;
+        let shift_mm = f64::from(k) * p.mm_per_mirror;
+        let near_axis = block(374, 502, 20);
+        let shifted = block(374, 502 + k, 20);
+        let cells = vec![near_axis, shifted];
+        let bins = BinSettings {
+            bin_width_s: 100e-12,
+            bins: 1024,
+            offset_s: 0.0,
+        };
+        let centred = Instrument::default();
+        let mut off = centred;
+        off.laser.center_mm = [shift_mm, 0.0];
+        let a = ForwardModel::new(&scene, &centred, p, &cells, bins).expect("model");
+        let b = ForwardModel::new(&scene, &off, p, &cells, bins).expect("model");
+        let weight = |m: &ForwardModel, c: u32| {
+            m.target_cells(0)
+                .iter()
+                .find(|&&(i, _)| i == c)
+                .map(|&(_, w)| w)
+                .expect("cell sees the wall")
+        };
+        // The off-axis beam gives the shifted cell what the centred beam gives the central one.
+        let (want, got) = (weight(&a, 0), weight(&b, 1));
+        assert!((got - want).abs() <= 1e-9 * want, "{got} vs {want}");
+        // And the central cell sees less of it than on axis: the shift is not lost.
+        assert!(weight(&b, 0) < 0.99 * weight(&a, 0));
+        assert!(weight(&a, 1) < 0.99 * weight(&b, 1));
     }
 
     #[test]
@@ -828,7 +837,8 @@ mod cost_tests {
             bins: 500,
             offset_s: 0.0,
         };
-        let err = ForwardModel::new(&scene, p, &[], short).expect_err("9 m is beyond 50 ns");
+        let err = ForwardModel::new(&scene, &Instrument::default(), p, &[], short)
+            .expect_err("9 m is beyond 50 ns");
         assert_eq!(err.kind(), "outside-window");
     }
 }

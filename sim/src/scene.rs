@@ -1,5 +1,7 @@
 //! Scene descriptions for the simulator: which reflecting targets stand where in the target
-//! plane, and the laser, receiver and detector parameters that turn them into photon counts.
+//! plane. A scene file may also carry the laser, receiver and detector sections of an
+//! instrument (kept for compatibility; the simulator then takes them as the rig's instrument),
+//! but the instrument itself is [`Instrument`], not part of the scene.
 //!
 //! Coordinates are target-plane millimetres with x to the right and y up, origin on the optical
 //! axis; angles are degrees, counter-clockwise positive. Scenes come from a small JSON format
@@ -10,6 +12,8 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use serde_json::{json, Map, Value};
+
+pub use r3dcgi_instrument::{Detector, Instrument, InstrumentError, Laser, Receiver};
 
 /// Largest accepted picture side, so a hostile or mistaken PNG header cannot make us allocate
 /// gigabytes before anything is decoded.
@@ -98,6 +102,20 @@ impl SceneError {
             SceneError::Image { .. } => "image",
             SceneError::Io { .. } => "io",
             SceneError::UnknownBuiltin { .. } => "unknown-builtin",
+        }
+    }
+}
+
+impl From<InstrumentError> for SceneError {
+    /// The instrument's fields sit at the same dotted paths in a scene file.
+    fn from(e: InstrumentError) -> Self {
+        match e {
+            InstrumentError::Parse { message, .. } => SceneError::Parse { message },
+            InstrumentError::UnknownField { field } => SceneError::UnknownField { field },
+            InstrumentError::InvalidValue { field, message } => {
+                SceneError::InvalidValue { field, message }
+            }
+            InstrumentError::Io { path, message } => SceneError::Io { path, message },
         }
     }
 }
@@ -497,88 +515,17 @@ fn ellipse_max_radius(center: [f64; 2], a: f64, b: f64, rotation_deg: f64) -> f6
     best.max(dist((lo + hi) / 2.0))
 }
 
-/// Pulsed source parameters.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Laser {
-    /// Energy per pulse.
-    pub pulse_energy_j: f64,
-    /// Wavelength, for the photon energy.
-    pub wavelength_m: f64,
-    /// Gaussian standard deviation of the pulse in time.
-    pub pulse_sigma_s: f64,
-    /// Beam waist at the target plane.
-    pub waist_mm: f64,
-}
-
-impl Default for Laser {
-    /// The paper's source: 1 nJ, 1550 nm, 1 ns, 25 mm waist.
-    fn default() -> Self {
-        Laser {
-            pulse_energy_j: 1e-9,
-            wavelength_m: 1550e-9,
-            pulse_sigma_s: 1e-9,
-            waist_mm: 25.0,
-        }
-    }
-}
-
-/// Collection optics; the aperture sets the solid angle of the returned light.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Receiver {
-    /// Diameter of the collecting lens.
-    pub aperture_diameter_mm: f64,
-}
-
-impl Default for Receiver {
-    /// A one-inch lens, as in the paper.
-    fn default() -> Self {
-        Receiver {
-            aperture_diameter_mm: 25.4,
-        }
-    }
-}
-
-/// Single-photon detector and timing electronics.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Detector {
-    /// Probability that an arriving photon is counted.
-    pub efficiency: f64,
-    /// Counts without any light.
-    pub dark_count_rate_hz: f64,
-    /// Counts from background light reaching the detector.
-    pub ambient_rate_hz: f64,
-    /// Standard deviation of the timing jitter.
-    pub jitter_sigma_ps: f64,
-    /// Histogram bins clip at this many counts.
-    pub saturation_counts_per_bin: u32,
-}
-
-impl Default for Detector {
-    /// The paper's single-photon detector figures.
-    fn default() -> Self {
-        Detector {
-            efficiency: 0.2,
-            dark_count_rate_hz: 1000.0,
-            ambient_rate_hz: 1.0e5,
-            jitter_sigma_ps: 50.0,
-            saturation_counts_per_bin: 1_000_000,
-        }
-    }
-}
-
-/// Everything the simulator needs to know about the world in front of the rig.
+/// What stands in front of the rig.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
     /// Label for reports: the built-in name or the file stem.
     pub name: String,
     /// The reflecting objects, 1 to 64 of them.
     pub targets: Vec<Target>,
-    /// Source parameters.
-    pub laser: Laser,
-    /// Collection optics.
-    pub receiver: Receiver,
-    /// Photon counting parameters.
-    pub detector: Detector,
+    /// The instrument sections the scene file carried (`laser`, `receiver`, `detector`,
+    /// `time_offset_ns`), `None` when it had none: a simulator without another instrument to go
+    /// by uses these.
+    pub instrument: Option<Instrument>,
 }
 
 impl Scene {
@@ -596,7 +543,9 @@ impl Scene {
                 message: format!("expected a JSON object, found {}", type_name(&root)),
             });
         };
-        check_keys(&root, "", &["targets", "laser", "receiver", "detector"])?;
+        let mut allowed = vec!["targets"];
+        allowed.extend(r3dcgi_instrument::TOP_LEVEL_KEYS);
+        check_keys(&root, "", &allowed)?;
         let list = match root.get("targets") {
             None => return Err(missing("targets")),
             Some(Value::Array(list)) => list,
@@ -613,12 +562,18 @@ impl Scene {
             .enumerate()
             .map(|(i, v)| parse_target(v, &format!("targets[{i}]"), base_dir))
             .collect::<Result<Vec<_>, _>>()?;
+        let has_instrument = r3dcgi_instrument::TOP_LEVEL_KEYS
+            .iter()
+            .any(|k| root.contains_key(*k));
+        let instrument = if has_instrument {
+            Some(Instrument::from_sections(&root).map_err(SceneError::from)?)
+        } else {
+            None
+        };
         Ok(Scene {
             name: name.to_string(),
             targets,
-            laser: parse_laser(root.get("laser"))?,
-            receiver: parse_receiver(root.get("receiver"))?,
-            detector: parse_detector(root.get("detector"))?,
+            instrument,
         })
     }
 
@@ -676,9 +631,7 @@ impl Scene {
         Ok(Scene {
             name: name.to_string(),
             targets,
-            laser: Laser::default(),
-            receiver: Receiver::default(),
-            detector: Detector::default(),
+            instrument: None,
         })
     }
 
@@ -693,27 +646,23 @@ impl Scene {
     }
 
     /// Serialise back to the JSON file format (all fields explicit, images by their source
-    /// string) so a run's spec.json can record the exact scene.
+    /// string) so a run's spec.json can record the exact scene; the instrument sections are
+    /// written only when the scene has them.
     pub fn to_json(&self) -> Value {
-        let l = &self.laser;
-        let d = &self.detector;
-        json!({
-            "targets": self.targets.iter().map(target_to_json).collect::<Vec<_>>(),
-            "laser": {
-                "pulse_energy_j": l.pulse_energy_j,
-                "wavelength_m": l.wavelength_m,
-                "pulse_sigma_s": l.pulse_sigma_s,
-                "waist_mm": l.waist_mm,
-            },
-            "receiver": {"aperture_diameter_mm": self.receiver.aperture_diameter_mm},
-            "detector": {
-                "efficiency": d.efficiency,
-                "dark_count_rate_hz": d.dark_count_rate_hz,
-                "ambient_rate_hz": d.ambient_rate_hz,
-                "jitter_sigma_ps": d.jitter_sigma_ps,
-                "saturation_counts_per_bin": d.saturation_counts_per_bin,
-            },
-        })
+        let mut out = Map::new();
+        out.insert(
+            "targets".into(),
+            Value::Array(self.targets.iter().map(target_to_json).collect()),
+        );
+        if let Some(Value::Object(sections)) = self.instrument.as_ref().map(Instrument::to_json) {
+            out.extend(sections);
+        }
+        Value::Object(out)
+    }
+
+    /// The scene's own instrument, or the default one when the scene has none.
+    pub fn instrument_or_default(&self) -> Instrument {
+        self.instrument.unwrap_or_default()
     }
 
     /// Distinct target distances, ascending (one time-of-flight peak each).
@@ -891,23 +840,6 @@ impl<'a> Fields<'a> {
         }
     }
 
-    /// A positive count; integral floats such as 1e6 are accepted, and the bound keeps the
-    /// conversion to `u32` exact.
-    fn count(&self, key: &str, default: u32) -> Result<u32, SceneError> {
-        let x = self.number(
-            key,
-            Some(f64::from(default)),
-            Bounds::Closed(1.0, f64::from(u32::MAX)),
-        )?;
-        if x.fract() == 0.0 {
-            return Ok(x as u32);
-        }
-        Err(SceneError::InvalidValue {
-            field: join(self.path, key),
-            message: format!("must be an integer in [1, {}], got {x}", u32::MAX),
-        })
-    }
-
     /// An optional string value.
     fn string(&self, key: &str) -> Result<Option<&'a str>, SceneError> {
         match self.map.get(key) {
@@ -1037,58 +969,6 @@ fn parse_center(f: &Fields<'_>) -> Result<[f64; 2], SceneError> {
     Ok(out)
 }
 
-fn parse_laser(value: Option<&Value>) -> Result<Laser, SceneError> {
-    let d = Laser::default();
-    let Some(value) = value else { return Ok(d) };
-    let keys = [
-        "pulse_energy_j",
-        "wavelength_m",
-        "pulse_sigma_s",
-        "waist_mm",
-    ];
-    let f = Fields::new(value, "laser", &keys)?;
-    Ok(Laser {
-        pulse_energy_j: f.number(keys[0], Some(d.pulse_energy_j), Bounds::OpenLow(0.0, 1.0))?,
-        wavelength_m: f.number(keys[1], Some(d.wavelength_m), Bounds::Closed(1e-7, 1e-4))?,
-        pulse_sigma_s: f.number(keys[2], Some(d.pulse_sigma_s), Bounds::OpenLow(0.0, 1e-6))?,
-        waist_mm: f.number(keys[3], Some(d.waist_mm), Bounds::OpenLow(0.0, 1e4))?,
-    })
-}
-
-fn parse_receiver(value: Option<&Value>) -> Result<Receiver, SceneError> {
-    let d = Receiver::default();
-    let Some(value) = value else { return Ok(d) };
-    let f = Fields::new(value, "receiver", &["aperture_diameter_mm"])?;
-    Ok(Receiver {
-        aperture_diameter_mm: f.number(
-            "aperture_diameter_mm",
-            Some(d.aperture_diameter_mm),
-            Bounds::OpenLow(0.0, 1e4),
-        )?,
-    })
-}
-
-fn parse_detector(value: Option<&Value>) -> Result<Detector, SceneError> {
-    let d = Detector::default();
-    let Some(value) = value else { return Ok(d) };
-    let keys = [
-        "efficiency",
-        "dark_count_rate_hz",
-        "ambient_rate_hz",
-        "jitter_sigma_ps",
-        "saturation_counts_per_bin",
-    ];
-    let f = Fields::new(value, "detector", &keys)?;
-    let rate = Bounds::Closed(0.0, 1e12);
-    Ok(Detector {
-        efficiency: f.number(keys[0], Some(d.efficiency), Bounds::OpenLow(0.0, 1.0))?,
-        dark_count_rate_hz: f.number(keys[1], Some(d.dark_count_rate_hz), rate)?,
-        ambient_rate_hz: f.number(keys[2], Some(d.ambient_rate_hz), rate)?,
-        jitter_sigma_ps: f.number(keys[3], Some(d.jitter_sigma_ps), Bounds::Closed(0.0, 1e6))?,
-        saturation_counts_per_bin: f.count(keys[4], d.saturation_counts_per_bin)?,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1120,8 +1000,7 @@ mod tests {
         for name in Scene::BUILTIN_NAMES {
             let s = Scene::builtin(name).expect("builtin");
             assert_eq!(s.name, *name);
-            assert_eq!(s.laser, Laser::default());
-            assert_eq!(s.detector, Detector::default());
+            assert_eq!(s.instrument, None);
         }
         let paper = Scene::load("paper").expect("paper");
         assert_eq!(paper.targets.len(), 4);
@@ -1328,7 +1207,7 @@ mod tests {
         invalid-value | `targets[0].center_mm`   | {"targets": [{C, "center_mm": [1]}]}
         invalid-value | `targets[0].center_mm[1]`| {"targets": [{C, "center_mm": [1, "a"]}]}
         invalid-value | integer                  | {"targets": [{C}], "detector": {"saturation_counts_per_bin": 2.5}}
-        invalid-value | [1e-7, 1e-4], got 0     | {"targets": [{C}], "laser": {"wavelength_m": 0}}
+        invalid-value | [1e-7, 1e-4] m, got 0   | {"targets": [{C}], "laser": {"wavelength_m": 0}}
         invalid-value | `receiver`               | {"targets": [{C}], "receiver": 3}
         invalid-value | `targets`                | {"targets": []}
         invalid-value | `targets[0].clip`        | {"targets": [{"shape": "image", "path": "x.png", "clip": "box", "width_mm": 1, "height_mm": 1, "distance_m": 1}]}
@@ -1368,10 +1247,32 @@ mod tests {
                 "laser": {"waist_mm": 10}, "detector": {"saturation_counts_per_bin": 1e3}}"#,
         )
         .expect("scene");
-        assert_eq!(s.laser.waist_mm, 10.0);
-        assert_eq!(s.laser.pulse_energy_j, Laser::default().pulse_energy_j);
-        assert_eq!(s.receiver, Receiver::default());
-        assert_eq!(s.detector.saturation_counts_per_bin, 1000);
+        let i = s.instrument.expect("the scene has instrument sections");
+        assert_eq!(i.laser.waist_mm, 10.0);
+        assert_eq!(i.laser.pulse_energy_j, Laser::default().pulse_energy_j);
+        assert_eq!(i.receiver, Receiver::default());
+        assert_eq!(i.detector.saturation_counts_per_bin, 1000);
+        assert_eq!(i.time_offset_s, 0.0);
+        // Without any section there is no instrument; the new keys are read too.
+        let bare = parse(r#"{"targets": [{"shape": "circle", "radius_mm": 4, "distance_m": 2}]}"#)
+            .expect("bare");
+        assert_eq!(bare.instrument, None);
+        assert_eq!(bare.instrument_or_default(), Instrument::default());
+        assert!(!bare
+            .to_json()
+            .as_object()
+            .expect("object")
+            .contains_key("laser"));
+        let shifted = parse(
+            r#"{"targets": [{"shape": "circle", "radius_mm": 4, "distance_m": 2}],
+                "time_offset_ns": 0.4, "laser": {"center_mm": [3, 0]}}"#,
+        )
+        .expect("shifted");
+        let i = shifted.instrument.expect("instrument");
+        assert_eq!(i.laser.center_mm, [3.0, 0.0]);
+        assert!((i.time_offset_s - 0.4e-9).abs() < 1e-21);
+        let again = parse(&shifted.to_json().to_string()).expect("round trip");
+        assert_eq!(again.instrument.map(|i| i.laser), Some(i.laser));
         let t = &s.targets[0];
         assert_eq!(
             (t.center_mm, t.reflectivity, t.rotation_deg, t.scale),

@@ -53,7 +53,8 @@ fn world_and_cells() -> (ForwardModel, Vec<MirrorSet>) {
         bins: 1024,
         offset_s: 0.0,
     };
-    let model = ForwardModel::new(&scene, projection, &cells, bins).expect("model");
+    let model =
+        ForwardModel::new(&scene, &Default::default(), projection, &cells, bins).expect("model");
     (model, cells)
 }
 

@@ -32,7 +32,14 @@ fn bins() -> BinSettings {
 /// A world whose mirrors light the centre of the pentagram.
 fn world() -> SimWorld {
     let scene = Scene::builtin("pentagram").expect("scene");
-    let model = ForwardModel::new(&scene, Projection::fit_field(25.0), &[], bins()).expect("model");
+    let model = ForwardModel::new(
+        &scene,
+        &Default::default(),
+        Projection::fit_field(25.0),
+        &[],
+        bins(),
+    )
+    .expect("model");
     let world = SimWorld::new(model, SEED, SimTiming::Fast);
     let mut frame = DmdFrame::dark();
     for r in 364..404 {

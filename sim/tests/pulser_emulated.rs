@@ -33,6 +33,7 @@ fn world() -> SimWorld {
     let scene = Scene::builtin("pentagram").expect("scene");
     let model = ForwardModel::new(
         &scene,
+        &Default::default(),
         Projection::fit_field(25.0),
         &[],
         BinSettings {

@@ -13,7 +13,7 @@ use crate::imaging::layout::LayoutSpec;
 use crate::imaging::metrics::image_metrics;
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::{reconstruct, Method};
-use crate::imaging::truth::{matching_distance, truth_cells};
+use r3dcgi_sim::truth::{matching_distance, truth_cells};
 use r3dcgi_sim::Scene;
 use serde::Serialize;
 use std::path::Path;
@@ -138,7 +138,12 @@ pub async fn speed_error(
                         matching_distance(&prepared.scene, r.window.depth_m).map(|d| (r, d))
                     })
                     .map(|(r, d)| {
-                        let truth = truth_cells(&prepared.layout, &prepared.scene, Some(d));
+                        let truth = truth_cells(
+                            prepared.layout.mirror_sets(),
+                            prepared.layout.projection(),
+                            &prepared.scene,
+                            Some(d),
+                        );
                         image_metrics(&r.cells, &truth)
                     })
                     .max_by(|a, b| {

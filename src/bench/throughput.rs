@@ -29,10 +29,10 @@ use crate::imaging::recon::{
     ReconSettings,
 };
 use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
-use crate::imaging::truth::{matching_distance, truth_cells};
 use crate::run::{self, Backend, PreparedRun, SimulateRequest};
 use r3dcgi_drivers::{BinSettings, Dmd, DmdFrame};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
+use r3dcgi_sim::truth::{matching_distance, truth_cells};
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -654,7 +654,12 @@ async fn solver_figures(
         ));
     };
     let distance = matching_distance(&prepared.scene, slice.window.depth_m);
-    let truth = truth_cells(&prepared.layout, &prepared.scene, distance);
+    let truth = truth_cells(
+        prepared.layout.mirror_sets(),
+        prepared.layout.projection(),
+        &prepared.scene,
+        distance,
+    );
     let mut out = BTreeMap::new();
     pool.install(|| {
         for method in [Method::Gi, Method::Cgls, Method::Tv] {

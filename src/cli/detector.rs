@@ -160,7 +160,8 @@ impl EmulatedWorld {
             bins: DEFAULT_BINS,
             offset_s: 0.0,
         };
-        let model = ForwardModel::new(&scene, layout.projection(), &cells, bins)
+        let instrument = scene.instrument_or_default();
+        let model = ForwardModel::new(&scene, &instrument, layout.projection(), &cells, bins)
             .map_err(|e| other("physics", e.to_string()))?;
         let world = SimWorld::new(model, r3dcgi::run::noise_seed(1), SimTiming::Fast);
         Ok(Self { world, cells })

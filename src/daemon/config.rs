@@ -6,6 +6,7 @@
 //! (for a laser limit, a silent default would be a safety problem).
 
 use r3dcgi_drivers::serial::SerialSelector;
+use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::SimTiming;
 use serde::Deserialize;
 use std::fmt;
@@ -247,6 +248,10 @@ pub struct Config {
     pub devices: DevicesConfig,
     /// Whether simulated devices run as fast as the CPU allows or take the real devices' time.
     pub sim_timing: SimTiming,
+    /// The rig's nominal instrument (`[instrument]`): what every daemon run's reconstruction
+    /// assumes without a calibration, and what the laser limits are checked on. On the `sim`
+    /// backend it is also the simulated rig's true instrument unless a run asks for another.
+    pub instrument: Instrument,
 }
 
 impl Default for Config {
@@ -262,6 +267,7 @@ impl Default for Config {
             safety: SafetyConfig::default(),
             devices: DevicesConfig::default(),
             sim_timing: SimTiming::Fast,
+            instrument: Instrument::default(),
         }
     }
 }
@@ -364,6 +370,24 @@ impl Config {
             return Err(ConfigError::invalid(
                 "laser.max_pulses_per_pattern",
                 "must be at least 1",
+            ));
+        }
+        self.instrument.validate().map_err(|e| {
+            let field = e
+                .field()
+                .map_or("instrument".into(), |f| format!("instrument.{f}"));
+            ConfigError::invalid(field, e.to_string())
+        })?;
+        // The configured laser is the one that fires: its pulse energy must be within the limit
+        // it is checked against, or every run would be refused one by one.
+        let energy = self.instrument.laser.pulse_energy_j;
+        if energy > self.laser.max_pulse_energy_j {
+            return Err(ConfigError::invalid(
+                "instrument.laser.pulse_energy_j",
+                format!(
+                    "{energy} J exceeds the limit laser.max_pulse_energy_j = {} J",
+                    self.laser.max_pulse_energy_j
+                ),
             ));
         }
         if self.layouts.max_cells == 0 {
@@ -474,6 +498,47 @@ mod tests {
     #[test]
     fn default_bind_constant_matches_default() {
         assert_eq!(Config::default().bind.to_string(), DEFAULT_BIND);
+    }
+
+    #[test]
+    fn the_instrument_section_is_read_with_units_and_checked() {
+        let c = Config::default();
+        assert_eq!(c.instrument, Instrument::default());
+        let text = r#"
+[instrument]
+time_offset_ns = 0.4
+[instrument.laser]
+pulse_energy_j = 2e-9
+waist_mm = 18.75
+center_mm = [3.0, 0.0]
+[instrument.detector]
+efficiency = 0.14
+saturation_counts_per_bin = 65535
+"#;
+        let c = Config::from_toml_str(text, "t.toml").expect("parses");
+        c.validate().expect("valid");
+        assert_eq!(c.instrument.laser.pulse_energy_j, 2e-9);
+        assert_eq!(c.instrument.laser.center_mm, [3.0, 0.0]);
+        assert_eq!(c.instrument.detector.saturation_counts_per_bin, 65535);
+        assert!((c.instrument.time_offset_s - 0.4e-9).abs() < 1e-21);
+        assert_eq!(c.instrument.receiver, Default::default());
+        // A typo and a bad value are named by their dotted path.
+        let e = Config::from_toml_str("[instrument.detector]\ngain = 2\n", "t.toml")
+            .expect_err("unknown key");
+        assert!(e.to_string().contains("detector.gain"), "{e}");
+        let e = Config::from_toml_str("[instrument.laser]\nwaist_mm = -1\n", "t.toml")
+            .expect_err("negative waist");
+        assert!(e.to_string().contains("laser.waist_mm"), "{e}");
+        // The configured laser must be within the configured limit.
+        let hot = "[laser]\nmax_pulse_energy_j = 1e-9\n[instrument.laser]\npulse_energy_j = 5e-9\n";
+        let e = Config::from_toml_str(hot, "t.toml")
+            .expect("parses")
+            .validate()
+            .expect_err("over the limit");
+        assert!(
+            matches!(&e, ConfigError::Invalid { field, .. } if field == "instrument.laser.pulse_energy_j"),
+            "{e}"
+        );
     }
 
     #[test]

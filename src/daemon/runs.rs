@@ -259,9 +259,7 @@ impl RunManager {
             Scene::builtin("paper").unwrap_or_else(|_| Scene {
                 name: "empty".into(),
                 targets: Vec::new(),
-                laser: Default::default(),
-                receiver: Default::default(),
-                detector: Default::default(),
+                instrument: None,
             })
         });
         let hardware = (config.backend == BackendChoice::Hardware)

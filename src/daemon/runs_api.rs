@@ -284,19 +284,19 @@ fn parse_request(
         BackendChoice::Hardware => Scene {
             name: "hardware".into(),
             targets: Vec::new(),
-            laser: Default::default(),
-            receiver: Default::default(),
-            detector: Default::default(),
+            instrument: None,
         },
     };
+    let mut instrument = scene.instrument_or_default();
     if let Some(e) = energy {
         if e.is_finite() && e > 0.0 {
-            scene.laser.pulse_energy_j = e;
+            instrument.laser.pulse_energy_j = e;
+            scene.instrument = Some(instrument);
         } else {
             errors.push(field("pulse_energy_j", "must be a positive number"));
         }
     }
-    let e = scene.laser.pulse_energy_j;
+    let e = instrument.laser.pulse_energy_j;
     if e > limits.max_pulse_energy_j {
         errors.push(field(
             if energy.is_some() {
@@ -352,7 +352,7 @@ fn parse_request(
         "patterns": patterns.as_str(),
         "pulses_per_pattern": pulses,
         "repetition_rate_hz": rate,
-        "pulse_energy_j": scene.laser.pulse_energy_j,
+        "pulse_energy_j": instrument.laser.pulse_energy_j,
         "bins": bins,
         "bin_width_ps": width_ps,
         "offset_ns": offset_ns,

@@ -729,6 +729,12 @@ impl Layout {
         &self.cells
     }
 
+    /// Every cell's mirrors, in index order (what code outside the imaging core, such as the
+    /// simulator's truth sampling, takes instead of the layout).
+    pub fn mirror_sets(&self) -> impl ExactSizeIterator<Item = &MirrorSet> + '_ {
+        self.cells.iter().map(|c| &c.mirrors)
+    }
+
     /// Number of cells.
     pub fn len(&self) -> usize {
         self.cells.len()

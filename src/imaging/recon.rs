@@ -12,13 +12,14 @@ use super::kernels::{
 };
 use super::layout::Layout;
 use super::patterns::PatternSet;
+use super::response::InstrumentResponse;
 use super::solvers::{cgls, tv, CellGrid, CellProblem, CglsOptions, SolveDiagnostics, TvOptions};
-use r3dcgi_drivers::{BinSettings, DMD_COLS, DMD_ROWS};
-use r3dcgi_sim::physics::{
-    beam_radius_mm, detected_per_mm2, gaussian_fraction, return_sigma_s, SPEED_OF_LIGHT_M_S,
-};
-use r3dcgi_sim::Scene;
+use r3dcgi_drivers::BinSettings;
+use r3dcgi_instrument::SPEED_OF_LIGHT_M_S;
 use serde::{Deserialize, Serialize};
+
+/// The nominal flat field, kept here for callers that knew it here.
+pub use super::response::flat_field;
 
 /// Reconstruction methods.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -101,22 +102,56 @@ pub struct SliceWindow {
     pub first_bin: usize,
     /// One past the last bin.
     pub end_bin: usize,
-    /// Sub-bin centroid of the return, seconds after the pulse.
+    /// Sub-bin centroid of the return on the detector's time axis, seconds after the pulse.
     pub centroid_s: f64,
-    /// Depth `c t / 2` at the centroid, metres.
+    /// Depth `c (t - t0) / 2` at the centroid, metres (`t0` the instrument's time zero).
     pub depth_m: f64,
-    /// Background per bin per pattern (the noise floor), counts.
+    /// Background per bin per pattern (the noise floor) over the window, counts.
     pub floor_per_bin: f64,
 }
 
+/// What slice detection needs to know about the instrument.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SliceSearch<'a> {
+    /// Standard deviation of a return in time, s (smoothing and reach).
+    pub sigma_s: f64,
+    /// Detector time of a return from distance zero, s.
+    pub time_zero_s: f64,
+    /// A measured floor per bin (counts per pattern): when given, and as long as the
+    /// histograms, the threshold and the subtracted floor come from it rather than from the
+    /// data's median.
+    pub floor_per_bin: Option<&'a [f64]>,
+}
+
+impl<'a> SliceSearch<'a> {
+    /// Returns of width `sigma_s` with time zero at 0 and the floor estimated from the data.
+    pub fn new(sigma_s: f64) -> Self {
+        Self {
+            sigma_s,
+            time_zero_s: 0.0,
+            floor_per_bin: None,
+        }
+    }
+
+    /// What `response` says about returns, time zero and the floor.
+    pub fn from_response(response: &'a dyn InstrumentResponse) -> Self {
+        Self {
+            sigma_s: response.return_sigma_s(),
+            time_zero_s: response.time_zero_s(),
+            floor_per_bin: response.floor_per_bin(),
+        }
+    }
+}
+
 /// Finds depth slices in the pattern-summed histogram. A slice is a peak that stands clearly
-/// above the noise floor (median + 6 Poisson sigmas) and is separated from any higher peak by a
-/// valley below half its height; its window runs to the valleys between neighbouring peaks (or to
+/// above the noise floor (floor + 6 Poisson sigmas; the floor is the measured one when
+/// `search` has it, else the median bin) and is separated from any higher peak by a valley
+/// below half its height; its window runs to the valleys between neighbouring peaks (or to
 /// where the signal sinks into the floor), at most `4 sigma_s` either side of the peak.
 pub fn detect_slices(
     histograms: &HistogramSet,
     bins: BinSettings,
-    sigma_s: f64,
+    search: &SliceSearch<'_>,
     max_slices: usize,
 ) -> Vec<SliceWindow> {
     let m = histograms.len();
@@ -124,6 +159,7 @@ pub fn detect_slices(
     if m == 0 || nb == 0 {
         return Vec::new();
     }
+    let sigma_s = search.sigma_s;
     // Exact integer sums (they vectorise); f64 only once the pattern sum is formed.
     let mut counts = vec![0u64; nb];
     for i in 0..m {
@@ -132,10 +168,17 @@ pub fn detect_slices(
         }
     }
     let total: Vec<f64> = counts.iter().map(|&c| c as f64).collect();
-    let mut sorted = total.clone();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[nb / 2];
-    let threshold = median + 6.0 * (median + 1.0).sqrt();
+    // The floor of the pattern sum in each bin: a measured floor (per pattern) times the
+    // patterns, or, without one (or with one for another time axis), the median bin.
+    let floor: Vec<f64> = match search.floor_per_bin {
+        Some(f) if f.len() == nb => f.iter().map(|&v| v.max(0.0) * m as f64).collect(),
+        _ => {
+            let mut sorted = total.clone();
+            sorted.sort_by(f64::total_cmp);
+            vec![sorted[nb / 2]; nb]
+        }
+    };
+    let threshold: Vec<f64> = floor.iter().map(|&f| f + 6.0 * (f + 1.0).sqrt()).collect();
     // Smooth over about one sigma so Poisson wiggles on a peak's flank are not taken for peaks.
     let half = ((sigma_s / bins.bin_width_s) / 2.0)
         .round()
@@ -149,7 +192,7 @@ pub fn detect_slices(
         .collect();
     let mut peaks: Vec<usize> = (0..nb)
         .filter(|&b| {
-            smooth[b] > threshold
+            smooth[b] > threshold[b]
                 && (b == 0 || smooth[b] > smooth[b - 1])
                 && (b + 1 == nb || smooth[b] >= smooth[b + 1])
         })
@@ -196,18 +239,19 @@ pub fn detect_slices(
             first = first.max(p.saturating_sub(reach));
             end = end.min(p + reach + 1);
             // Trim bins where the signal has sunk into the floor.
-            while first < p && smooth[first] <= threshold {
+            while first < p && smooth[first] <= threshold[first] {
                 first += 1;
             }
-            while end > p + 1 && smooth[end - 1] <= threshold {
+            while end > p + 1 && smooth[end - 1] <= threshold[end - 1] {
                 end -= 1;
             }
             let (mut w, mut wt) = (0.0, 0.0);
             for (b, &t) in total.iter().enumerate().take(end).skip(first) {
-                let excess = (t - median).max(0.0);
+                let excess = (t - floor[b]).max(0.0);
                 w += excess;
                 wt += excess * bins.bin_center_s(b);
             }
+            let window_floor = floor[first..end].iter().sum::<f64>() / (end - first) as f64;
             let centroid_s = if w > 0.0 {
                 wt / w
             } else {
@@ -217,57 +261,9 @@ pub fn detect_slices(
                 first_bin: first,
                 end_bin: end,
                 centroid_s,
-                depth_m: SPEED_OF_LIGHT_M_S * centroid_s / 2.0,
-                floor_per_bin: median / m as f64,
+                depth_m: SPEED_OF_LIGHT_M_S * (centroid_s - search.time_zero_s) / 2.0,
+                floor_per_bin: window_floor / m as f64,
             }
-        })
-        .collect()
-}
-
-/// Detected photons per pulse per unit reflectivity of each cell when fully lit, at `depth_m`:
-/// the flat field (beam profile, cell area, return and efficiency) that turns a correlation into
-/// a reflectivity estimate.
-///
-/// The beam is a centred Gaussian, so a mirror's weight `exp(k (x^2 + y^2))` is the product of a
-/// column factor and a row factor: 1024 + 768 exponentials per depth instead of one per mirror.
-/// A cell is stored as row runs, and the rows of most cells repeat the same column span, so the
-/// span's sum is reused while it repeats: the cost is about one multiply-add per run.
-pub fn flat_field(layout: &Layout, scene: &Scene, depth_m: f64) -> Vec<f64> {
-    let proj = layout.projection();
-    let area = proj.mirror_area_mm2();
-    let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, depth_m);
-    let on_axis = detected_per_mm2(scene, 0.0, depth_m) * area;
-    let k = -2.0 / (w * w);
-    let col_factor: Vec<f64> = (0..DMD_COLS)
-        .map(|c| {
-            let (x, _) = proj.mirror_center_mm(0, c);
-            (k * x * x).exp()
-        })
-        .collect();
-    let row_factor: Vec<f64> = (0..DMD_ROWS)
-        .map(|r| {
-            let (_, y) = proj.mirror_center_mm(r, 0);
-            (k * y * y).exp()
-        })
-        .collect();
-    layout
-        .cells()
-        .iter()
-        .map(|cell| {
-            let mut sum = 0.0;
-            let mut span = None;
-            let mut span_sum = 0.0;
-            for run in cell.mirrors.runs() {
-                let here = (run.col_start as usize, run.len as usize);
-                if span != Some(here) {
-                    span = Some(here);
-                    span_sum = col_factor
-                        .get(here.0..here.0 + here.1)
-                        .map_or(0.0, |f| f.iter().sum());
-                }
-                sum += row_factor.get(run.row as usize).copied().unwrap_or(0.0) * span_sum;
-            }
-            sum * on_axis
         })
         .collect()
 }
@@ -298,13 +294,15 @@ pub struct SliceResult {
 pub struct ReconSettings<'a> {
     /// The layout the patterns are on.
     pub layout: &'a Layout,
-    /// The instrument (laser, receiver, detector) for the flat field; targets are not used.
-    pub scene: &'a Scene,
+    /// What the reconstruction knows about the instrument: the flat field, the floor, the time
+    /// zero and the return's shape (nominal or measured).
+    pub response: &'a dyn InstrumentResponse,
     /// The time axis of the histograms.
     pub bins: BinSettings,
     /// Laser pulses per pattern.
     pub pulses_per_pattern: u32,
-    /// A count at or above which a bin is saturated, if known.
+    /// A count at or above which a bin is saturated, if known (callers fill it from the
+    /// response or the detector).
     pub saturation_counts: Option<u32>,
     /// The method.
     pub method: Method,
@@ -336,15 +334,16 @@ pub struct PlannedSlice {
 
 /// Finds the slices of `histograms` and computes their flat fields and scales.
 pub fn plan_frame(settings: &ReconSettings<'_>, histograms: &HistogramSet) -> FramePlan {
-    let sigma = return_sigma_s(settings.scene);
-    let windows = detect_slices(histograms, settings.bins, sigma, settings.max_slices);
+    let response = settings.response;
+    let search = SliceSearch::from_response(response);
+    let windows = detect_slices(histograms, settings.bins, &search, settings.max_slices);
     let slices = windows
         .into_iter()
         .map(|window| {
-            let flat = flat_field(settings.layout, settings.scene, window.depth_m);
+            let flat = response.flat_field(settings.layout, window.depth_m);
             let a = settings.bins.offset_s + window.first_bin as f64 * settings.bins.bin_width_s;
             let b = settings.bins.offset_s + window.end_bin as f64 * settings.bins.bin_width_s;
-            let fraction = gaussian_fraction(window.centroid_s, sigma, a, b).max(1e-12);
+            let fraction = response.window_fraction(window.centroid_s, a, b).max(1e-12);
             PlannedSlice {
                 window,
                 flat,
@@ -805,6 +804,31 @@ pub fn for_each_lit(words: &[u64], n: usize, mut f: impl FnMut(usize)) {
 mod tests {
     use super::*;
     use crate::imaging::layout::LayoutSpec;
+    use crate::imaging::response::NominalResponse;
+
+    /// The default instrument's nominal response: these tests give their own flat fields.
+    const NOMINAL: NominalResponse = NominalResponse {
+        instrument: r3dcgi_instrument::Instrument {
+            laser: r3dcgi_instrument::Laser {
+                pulse_energy_j: 1e-9,
+                wavelength_m: 1550e-9,
+                pulse_sigma_s: 1e-9,
+                waist_mm: 25.0,
+                center_mm: [0.0, 0.0],
+            },
+            receiver: r3dcgi_instrument::Receiver {
+                aperture_diameter_mm: 25.4,
+            },
+            detector: r3dcgi_instrument::Detector {
+                efficiency: 0.2,
+                dark_count_rate_hz: 1000.0,
+                ambient_rate_hz: 1e5,
+                jitter_sigma_ps: 50.0,
+                saturation_counts_per_bin: 1_000_000,
+            },
+            time_offset_s: 0.0,
+        },
+    };
 
     fn bins(n: u32) -> BinSettings {
         BinSettings {
@@ -917,35 +941,6 @@ mod tests {
     }
 
     #[test]
-    fn the_separable_flat_field_is_the_per_mirror_sum() {
-        let scene = Scene::builtin("paper").expect("scene");
-        for spec in [
-            LayoutSpec::retina(8, 40, 25.0),
-            LayoutSpec::cartesian(24, 24, 40.0),
-        ] {
-            let layout = spec.build().expect("layout");
-            let proj = layout.projection();
-            for depth in [6.0, 9.0, 2500.0] {
-                let w = beam_radius_mm(scene.laser.waist_mm, scene.laser.wavelength_m, depth);
-                let on_axis = detected_per_mm2(&scene, 0.0, depth) * proj.mirror_area_mm2();
-                let fast = flat_field(&layout, &scene, depth);
-                for (cell, got) in layout.cells().iter().zip(&fast) {
-                    let want: f64 = cell
-                        .mirrors
-                        .mirrors()
-                        .map(|(r, c)| {
-                            let (x, y) = proj.mirror_center_mm(r, c);
-                            (-2.0 * (x * x + y * y) / (w * w)).exp()
-                        })
-                        .sum::<f64>()
-                        * on_axis;
-                    assert!((got - want).abs() <= 1e-12 * want, "{got} vs {want}");
-                }
-            }
-        }
-    }
-
-    #[test]
     fn the_grouped_frame_path_matches_the_per_slice_loops() {
         let layout = LayoutSpec::cartesian(16, 16, 25.0).build().expect("layout");
         let n = layout.len();
@@ -1004,11 +999,10 @@ mod tests {
                 },
             ],
         };
-        let scene = Scene::builtin("pentagram").expect("scene");
         for method in [Method::Gi, Method::Dgi] {
             let settings = ReconSettings {
                 layout: &layout,
-                scene: &scene,
+                response: &NOMINAL,
                 bins: bins(nb as u32),
                 pulses_per_pattern: 1,
                 saturation_counts: Some(cap),
@@ -1041,14 +1035,13 @@ mod tests {
             .collect();
         // 1e9 counts of pedestal, modulation of 4e3 counts per lit cell: 1e-6 relative per cell.
         let (p, h) = synthetic(&layout, &rho, 4000, 1e9, 4000.0);
-        let windows = detect_slices(&h, bins(100), 1e-10, 4);
+        let windows = detect_slices(&h, bins(100), &SliceSearch::new(1e-10), 4);
         assert_eq!(windows.len(), 1);
         let w = windows[0].clone();
         let flat = vec![1.0; 64];
-        let scene = Scene::builtin("pentagram").expect("scene");
         let settings = ReconSettings {
             layout: &layout,
-            scene: &scene,
+            response: &NOMINAL,
             bins: bins(100),
             pulses_per_pattern: 1,
             saturation_counts: None,
@@ -1069,12 +1062,11 @@ mod tests {
             .map(|c| if (c % 8) < 4 { 1.0 } else { 0.0 })
             .collect();
         let (p, h) = synthetic(&layout, &rho, 4000, 1e9, 4000.0);
-        let w = detect_slices(&h, bins(100), 1e-10, 4)[0].clone();
-        let scene = Scene::builtin("pentagram").expect("scene");
+        let w = detect_slices(&h, bins(100), &SliceSearch::new(1e-10), 4)[0].clone();
         for method in [Method::Cgls, Method::Tv] {
             let settings = ReconSettings {
                 layout: &layout,
-                scene: &scene,
+                response: &NOMINAL,
                 bins: bins(100),
                 pulses_per_pattern: 1,
                 saturation_counts: None,
@@ -1092,10 +1084,9 @@ mod tests {
     #[test]
     fn identical_patterns_and_constant_buckets_give_flagged_empty_slices() {
         let layout = LayoutSpec::cartesian(4, 4, 25.0).build().expect("layout");
-        let scene = Scene::builtin("pentagram").expect("scene");
         let settings = ReconSettings {
             layout: &layout,
-            scene: &scene,
+            response: &NOMINAL,
             bins: bins(100),
             pulses_per_pattern: 1,
             saturation_counts: None,
@@ -1150,18 +1141,100 @@ mod tests {
     }
 
     #[test]
+    fn depth_is_measured_from_the_time_zero() {
+        assert_eq!(NOMINAL.instrument, r3dcgi_instrument::Instrument::default());
+        let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
+        let rho = vec![0.5; 64];
+        let (_, h) = synthetic(&layout, &rho, 200, 400.0, 40.0);
+        let zero = detect_slices(&h, bins(100), &SliceSearch::new(1e-10), 4);
+        let late = SliceSearch {
+            time_zero_s: 0.4e-9,
+            ..SliceSearch::new(1e-10)
+        };
+        let shifted = detect_slices(&h, bins(100), &late, 4);
+        assert_eq!(zero.len(), 1);
+        assert_eq!(shifted.len(), 1);
+        // Same window and centroid on the detector's axis; the depth is c * 0.4 ns / 2 nearer.
+        assert_eq!(zero[0].first_bin, shifted[0].first_bin);
+        assert_eq!(zero[0].centroid_s, shifted[0].centroid_s);
+        let dz = zero[0].depth_m - shifted[0].depth_m;
+        assert!((dz - SPEED_OF_LIGHT_M_S * 0.2e-9).abs() < 1e-12, "{dz}");
+        // plan_frame takes the time zero from the response.
+        let mut instrument = NOMINAL.instrument;
+        instrument.time_offset_s = 0.4e-9;
+        let response = NominalResponse::new(instrument);
+        let settings = ReconSettings {
+            layout: &layout,
+            response: &response,
+            bins: bins(100),
+            pulses_per_pattern: 1,
+            saturation_counts: None,
+            method: Method::Gi,
+            max_slices: 4,
+        };
+        let plan = plan_frame(&settings, &h);
+        assert_eq!(plan.slices[0].window.depth_m, shifted[0].depth_m);
+    }
+
+    #[test]
+    fn a_measured_floor_sets_the_threshold_and_the_subtracted_floor() {
+        // A floor of 20 counts per pattern in the first 30 bins (a stray light pulse, say) and 1
+        // elsewhere, and one return at bins 70..74.
+        let (m, nb) = (100usize, 100usize);
+        let floor: Vec<f64> = (0..nb).map(|b| if b < 30 { 20.0 } else { 1.0 }).collect();
+        let mut counts = vec![0u32; m * nb];
+        for i in 0..m {
+            for b in 0..nb {
+                counts[i * nb + b] = floor[b] as u32 + if (70..74).contains(&b) { 30 } else { 0 };
+            }
+        }
+        let h = HistogramSet {
+            bins: nb,
+            counts,
+            saturated: Vec::new(),
+        };
+        // From the data alone the step looks like a return.
+        let guessed = detect_slices(&h, bins(100), &SliceSearch::new(1e-10), 4);
+        assert_eq!(guessed.len(), 2, "{guessed:?}");
+        let measured = SliceSearch {
+            floor_per_bin: Some(&floor),
+            ..SliceSearch::new(1e-10)
+        };
+        let found = detect_slices(&h, bins(100), &measured, 4);
+        assert_eq!(found.len(), 1, "{found:?}");
+        assert!(
+            found[0].first_bin >= 66 && found[0].end_bin <= 78,
+            "{found:?}"
+        );
+        assert_eq!(found[0].floor_per_bin, 1.0);
+        let centre = SPEED_OF_LIGHT_M_S * bins(100).bin_center_s(71) / 2.0;
+        let half_bin = SPEED_OF_LIGHT_M_S * 0.5e-10 / 2.0;
+        assert!(
+            (found[0].depth_m - centre - half_bin).abs() < 1e-9,
+            "{found:?}"
+        );
+        // A floor for another time axis is not used.
+        let short = &floor[..50];
+        let other = SliceSearch {
+            floor_per_bin: Some(short),
+            ..SliceSearch::new(1e-10)
+        };
+        assert_eq!(detect_slices(&h, bins(100), &other, 4), guessed);
+    }
+
+    #[test]
     fn no_return_means_no_slice() {
         let h = HistogramSet {
             bins: 50,
             counts: vec![0; 500],
             saturated: Vec::new(),
         };
-        assert!(detect_slices(&h, bins(50), 1e-10, 4).is_empty());
+        assert!(detect_slices(&h, bins(50), &SliceSearch::new(1e-10), 4).is_empty());
         let h = HistogramSet {
             bins: 50,
             counts: vec![],
             saturated: Vec::new(),
         };
-        assert!(detect_slices(&h, bins(50), 1e-10, 4).is_empty());
+        assert!(detect_slices(&h, bins(50), &SliceSearch::new(1e-10), 4).is_empty());
     }
 }

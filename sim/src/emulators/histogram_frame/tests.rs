@@ -16,7 +16,14 @@ fn world() -> SimWorld {
         bins: 1024,
         offset_s: 0.0,
     };
-    let model = ForwardModel::new(&scene, Projection::fit_field(25.0), &[], bins).expect("model");
+    let model = ForwardModel::new(
+        &scene,
+        &Default::default(),
+        Projection::fit_field(25.0),
+        &[],
+        bins,
+    )
+    .expect("model");
     let world = SimWorld::new(model, 3, SimTiming::Fast);
     let mut frame = DmdFrame::dark();
     for r in 364..404 {
