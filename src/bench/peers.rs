@@ -222,8 +222,12 @@ pub async fn peers(options: &PeersOptions, mut progress: impl FnMut(&str)) -> Re
             progress(&format!("{name}: {} with r3dcgi", method.as_str()));
             let target = options.out.join(name).join(method.as_str());
             reconstruct_folder_with(dir, Some(recon_method), stop, Some(&target))?;
-            let settings =
-                recon_settings(&folder.layout, &folder.scene, &folder.spec, recon_method);
+            let settings = recon_settings(
+                &folder.layout,
+                folder.response(),
+                &folder.spec,
+                recon_method,
+            );
             let mut times = Vec::with_capacity(options.repeats);
             let mut slices = 0;
             for _ in 0..options.repeats {

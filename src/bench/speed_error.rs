@@ -118,7 +118,7 @@ pub async fn speed_error(
             for &method in &options.methods {
                 let settings = crate::run::recon_settings(
                     &prepared.layout,
-                    &prepared.scene,
+                    prepared.response(),
                     &prepared.spec,
                     method,
                 );

@@ -449,7 +449,12 @@ fn single_thread_pool() -> Result<rayon::ThreadPool> {
 }
 
 fn settings_for(prepared: &PreparedRun, method: Method) -> ReconSettings<'_> {
-    run::recon_settings(&prepared.layout, &prepared.scene, &prepared.spec, method)
+    run::recon_settings(
+        &prepared.layout,
+        prepared.response(),
+        &prepared.spec,
+        method,
+    )
 }
 
 /// The paper's Table 4 cases over its 25 mm field (§3.3), on the paper scene's four depths.

@@ -188,8 +188,10 @@ mod tests {
 
     #[test]
     fn the_nominal_response_reports_the_instrument() {
-        let mut i = Instrument::default();
-        i.time_offset_s = 0.4e-9;
+        let mut i = Instrument {
+            time_offset_s: 0.4e-9,
+            ..Default::default()
+        };
         i.detector.saturation_counts_per_bin = 77;
         let r = NominalResponse::new(i);
         assert_eq!(r.kind(), FlatFieldKind::Nominal);

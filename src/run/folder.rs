@@ -8,8 +8,11 @@ use crate::error::{Error, Result};
 use crate::imaging::layout::Layout;
 use crate::imaging::patterns::PatternSet;
 use crate::imaging::recon::{reconstruct, HistogramSet};
+use crate::imaging::response::{InstrumentResponse, NominalResponse};
 use crate::render;
 use ndarray::Array2;
+use r3dcgi_instrument::Instrument;
+use r3dcgi_sim::scene::SceneError;
 use r3dcgi_sim::Scene;
 use serde::Serialize;
 use std::path::Path;
@@ -68,7 +71,7 @@ pub fn write_preview(
     histograms: &HistogramSet,
 ) -> Result<()> {
     let spec = &prepared.spec;
-    let settings = recon_settings(&prepared.layout, &prepared.scene, spec, spec.method);
+    let settings = recon_settings(&prepared.layout, prepared.response(), spec, spec.method);
     let results = reconstruct(&settings, patterns, histograms);
     let n = spec.image_size;
     let cover = prepared.layout.pixel_cover(n, 4);
@@ -276,20 +279,30 @@ pub fn read_raw(dir: &Path, cells: usize, bins: usize) -> Result<(PatternSet, Hi
     Ok((patterns, histograms))
 }
 
-/// A run folder read and checked: its spec, the layout and scene (or instrument) it names, and
-/// the raw data.
+/// A run folder read and checked: its spec, the layout, scene and nominal instrument it names,
+/// and the raw data.
 #[derive(Debug)]
 pub struct RunFolder {
     /// `spec.json`.
     pub spec: RunSpec,
     /// The layout built from the spec.
     pub layout: Layout,
-    /// The spec's scene, or the default instrument without targets when it has none.
+    /// The spec's scene (no targets when it has none, so no truth).
     pub scene: Scene,
+    /// The nominal instrument's response: the spec's `instrument`, else (older specs) the
+    /// scene's instrument sections, else the default instrument.
+    pub nominal: NominalResponse,
     /// `patterns.npy`.
     pub patterns: PatternSet,
     /// `histograms.npy` with the flags of `saturated.npy`.
     pub histograms: HistogramSet,
+}
+
+impl RunFolder {
+    /// What a reconstruction of this folder knows about the instrument.
+    pub fn response(&self) -> &dyn InstrumentResponse {
+        &self.nominal
+    }
 }
 
 /// Reads `spec.json`, `patterns.npy`, `histograms.npy` and `saturated.npy` of run folder `dir`.
@@ -309,17 +322,26 @@ pub fn read_folder(dir: &Path) -> Result<RunFolder> {
         message: e.to_string(),
     })?;
     spec.layout = Layout::as_stored(spec.layout);
-    let scene = match &spec.scene {
-        Some(value) => Scene::from_json_str(&value.to_string(), dir, &spec.scene_name)?,
-        // No scene: the default instrument for the flat field, no targets, so no truth.
-        None => Scene {
-            name: spec.scene_name.clone(),
-            targets: Vec::new(),
-            laser: Default::default(),
-            receiver: Default::default(),
-            detector: Default::default(),
-        },
+    let no_targets = |instrument| Scene {
+        name: spec.scene_name.clone(),
+        targets: Vec::new(),
+        instrument,
     };
+    let scene = match &spec.scene {
+        // A hardware run records a scene without targets, which a scene file may not be.
+        Some(serde_json::Value::Object(map))
+            if map
+                .get("targets")
+                .and_then(|t| t.as_array())
+                .is_some_and(|t| t.is_empty()) =>
+        {
+            let sections = Instrument::from_sections(map).map_err(SceneError::from)?;
+            no_targets(map.keys().any(|k| k != "targets").then_some(sections))
+        }
+        Some(value) => Scene::from_json_str(&value.to_string(), dir, &spec.scene_name)?,
+        None => no_targets(None),
+    };
+    let nominal = NominalResponse::new(spec.instrument.or(scene.instrument).unwrap_or_default());
     if spec.image_size < 8 || spec.image_size > 1024 {
         return Err(Error::RunFolder {
             path: spec_path.display().to_string(),
@@ -336,6 +358,7 @@ pub fn read_folder(dir: &Path) -> Result<RunFolder> {
         spec,
         layout,
         scene,
+        nominal,
         patterns,
         histograms,
     })

@@ -8,7 +8,9 @@ use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
+use crate::imaging::response::{InstrumentResponse, NominalResponse};
 use r3dcgi_drivers::{BinSettings, PulserSettings};
+use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::{Deserialize, Serialize};
@@ -127,10 +129,22 @@ pub struct PreparedRun {
     pub spec: RunSpec,
     /// The built layout.
     pub layout: Layout,
-    /// The scene (simulated backends) or the instrument description (hardware).
+    /// The scene: its targets (simulated backends; none on hardware).
     pub scene: Scene,
+    /// The nominal instrument's response: what the reconstruction assumes.
+    pub nominal: NominalResponse,
+    /// The true instrument of a simulated rig (what the forward model is built with); `None` on
+    /// hardware.
+    pub true_instrument: Option<Instrument>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
+}
+
+impl PreparedRun {
+    /// What this run's reconstruction knows about the instrument.
+    pub fn response(&self) -> &dyn InstrumentResponse {
+        &self.nominal
+    }
 }
 
 /// Validates `req` against `scene` and resolves everything a run needs.
@@ -170,11 +184,17 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         period_s: 1.0 / req.repetition_rate_hz,
         ..default_pulser()
     };
+    // The nominal instrument: the scene file's sections, else the default; the simulated rig's
+    // true instrument: the nominal one.
+    let nominal = scene.instrument_or_default();
+    let true_instrument = nominal;
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
         backend: req.backend.as_str().into(),
         scene_name: scene.name.clone(),
         scene: Some(scene.to_json()),
+        instrument: Some(nominal),
+        true_instrument: Some(true_instrument),
         layout: layout.resolved_spec(),
         sampling_ratio: req.sampling_ratio,
         patterns: m,
@@ -202,6 +222,8 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         spec,
         layout,
         scene,
+        nominal: NominalResponse::new(nominal),
+        true_instrument: Some(true_instrument),
         plan,
     })
 }

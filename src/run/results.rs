@@ -17,10 +17,11 @@ use crate::imaging::recon::{
     plan_frame, reconstruct_planned_cgls, FramePlan, HistogramSet, Method, ReconSettings,
     SliceResult,
 };
+use crate::imaging::response::InstrumentResponse;
 use crate::imaging::solvers::{CglsOptions, ColumnScaling};
-use crate::imaging::truth::{matching_distance, truth_cells, truth_image};
 use crate::render;
 use r3dcgi_drivers::{BinSettings, SafetyReport};
+use r3dcgi_sim::truth::{matching_distance, truth_cells, truth_image};
 use r3dcgi_sim::Scene;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -100,20 +101,20 @@ pub fn reconstruct_planned_with_stop(
     reconstruct_planned_cgls(settings, plan, patterns, histograms, &options)
 }
 
-/// How a run's data is reconstructed with `method`: its layout and instrument, the spec's time
-/// axis and pulses, the detector's saturation limit and the report's slice limit.
+/// How a run's data is reconstructed with `method`: its layout and instrument response, the
+/// spec's time axis and pulses, the detector's saturation limit and the report's slice limit.
 pub fn recon_settings<'a>(
     layout: &'a Layout,
-    scene: &'a Scene,
+    response: &'a dyn InstrumentResponse,
     spec: &RunSpec,
     method: Method,
 ) -> ReconSettings<'a> {
     ReconSettings {
         layout,
-        scene,
+        response,
         bins: spec.bins,
         pulses_per_pattern: spec.pulses_per_pattern,
-        saturation_counts: Some(scene.detector.saturation_counts_per_bin),
+        saturation_counts: response.saturation_counts(),
         method,
         max_slices: MAX_SLICES,
     }
@@ -135,6 +136,7 @@ pub fn write_results(
         spec,
         &prepared.layout,
         &prepared.scene,
+        prepared.response(),
         &outcome.patterns,
         &histograms,
         spec.method,
@@ -184,13 +186,16 @@ pub fn reconstruct_folder_with(
     out: Option<&Path>,
 ) -> Result<Summary> {
     let t_start = Instant::now();
+    let folder = read_folder(dir)?;
+    let response = folder.response();
     let RunFolder {
         spec,
         layout,
         scene,
         patterns,
         histograms,
-    } = read_folder(dir)?;
+        ..
+    } = &folder;
     let method = method.unwrap_or(spec.method);
     if cgls_stop == CglsStop::Converged && method != Method::Cgls {
         return Err(Error::invalid(
@@ -205,17 +210,10 @@ pub fn reconstruct_folder_with(
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     if out != dir {
         write_json(&out.join("spec.json"), &spec)?;
-        write_raw(out, &patterns, &histograms)?;
+        write_raw(out, patterns, histograms)?;
     }
     let (slices, reconstruct_s) = reconstruct_and_write(
-        out,
-        &spec,
-        &layout,
-        &scene,
-        &patterns,
-        &histograms,
-        method,
-        cgls_stop,
+        out, spec, layout, scene, response, patterns, histograms, method, cgls_stop,
     )?;
     // Status, error and safety belong to the acquisition; keep what the original summary said.
     let old: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
@@ -315,12 +313,13 @@ fn reconstruct_and_write(
     spec: &RunSpec,
     layout: &Layout,
     scene: &Scene,
+    response: &dyn InstrumentResponse,
     patterns: &PatternSet,
     histograms: &HistogramSet,
     method: Method,
     cgls_stop: CglsStop,
 ) -> Result<(Vec<SliceSummary>, f64)> {
-    let settings = recon_settings(layout, scene, spec, method);
+    let settings = recon_settings(layout, response, spec, method);
     let t = Instant::now();
     let plan = plan_frame(&settings, histograms);
     let results = reconstruct_planned_with_stop(&settings, cgls_stop, &plan, patterns, histograms);
@@ -331,7 +330,7 @@ fn reconstruct_and_write(
     let mut images = Vec::with_capacity(results.len());
     for (k, (r, planned)) in results.iter().zip(&plan.slices).enumerate() {
         let distance = matching_distance(scene, r.window.depth_m);
-        let truth = truth_cells(layout, scene, distance);
+        let truth = truth_cells(layout.mirror_sets(), layout.projection(), scene, distance);
         let image = cover.resample(&r.cells);
         write_f32(&out.join(format!("slice_{k}.npy")), &image, n, n)?;
         write_f64(&out.join(format!("cells_{k}.npy")), &r.cells)?;
@@ -353,7 +352,7 @@ fn reconstruct_and_write(
         write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
         let facts = SliceFacts {
             scale: planned.scale,
-            saturation_counts: scene.detector.saturation_counts_per_bin,
+            saturation_counts: settings.saturation_counts.unwrap_or(u32::MAX),
         };
         summaries.push(slice_summary(k, r, &truth, distance, spec.bins, facts));
         images.push((r.empty_reason.is_none(), r.window.depth_m, image));

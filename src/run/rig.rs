@@ -9,8 +9,9 @@ use r3dcgi_sim::faults::{FaultPlan, Injection};
 use r3dcgi_sim::{ForwardModel, SimTiming, SimWorld};
 use std::sync::Arc;
 
-/// The simulated world's physics for a prepared run: the scene seen through the layout's cells
-/// (their mirror sets tell the model which mirrors ever switch together).
+/// The simulated world's physics for a prepared run: the scene seen through the true instrument
+/// and the layout's cells (their mirror sets tell the model which mirrors ever switch
+/// together).
 pub fn forward_model(prepared: &PreparedRun) -> Result<ForwardModel> {
     let hints: Vec<MirrorSet> = prepared
         .layout
@@ -18,8 +19,12 @@ pub fn forward_model(prepared: &PreparedRun) -> Result<ForwardModel> {
         .iter()
         .map(|c| c.mirrors.clone())
         .collect();
+    let true_instrument = prepared
+        .true_instrument
+        .unwrap_or(prepared.nominal.instrument);
     Ok(ForwardModel::new(
         &prepared.scene,
+        &true_instrument,
         prepared.layout.projection(),
         &hints,
         prepared.plan.bins,

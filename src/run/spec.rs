@@ -9,14 +9,16 @@ use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
 use crate::imaging::solvers::SolveDiagnostics;
 use r3dcgi_drivers::{BinSettings, PulserSettings, SafetyReport, TriggerSource};
+use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::SimTiming;
 use serde::{Deserialize, Serialize};
 
 /// Everything needed to repeat a run or reconstruct it again (`spec.json`).
 ///
 /// Only `layout` and `bins` are required, so a spec can be written by hand for data recorded
-/// elsewhere; every other field has a default (without a `scene` the default instrument is used
-/// for the flat field and no truth or metrics are computed).
+/// elsewhere; every other field has a default (without an `instrument`, the old scene's
+/// instrument sections or else the default instrument give the nominal flat field; without a
+/// `scene` no truth or metrics are computed).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSpec {
@@ -29,10 +31,18 @@ pub struct RunSpec {
     /// Scene name (built-in name or file stem).
     #[serde(default)]
     pub scene_name: String,
-    /// The scene, in the scene-file format (its laser, receiver and detector describe the
-    /// instrument; its targets give the truth).
+    /// The scene, in the scene-file format: its targets give the truth (and the instrument
+    /// sections it had, if any, are kept as they were).
     #[serde(default)]
     pub scene: Option<serde_json::Value>,
+    /// The nominal instrument: what the reconstruction assumes (`None` in specs written before
+    /// instruments were recorded).
+    #[serde(default)]
+    pub instrument: Option<Instrument>,
+    /// The true instrument of a simulated rig, which generated the data (`None` on hardware,
+    /// where only the rig knows it).
+    #[serde(default)]
+    pub true_instrument: Option<Instrument>,
     /// The layout, fully resolved.
     pub layout: LayoutSpec,
     /// Patterns per cell.
