@@ -37,7 +37,7 @@ pub enum InstrumentError {
     },
     /// A key the format does not define: most often a typo that would otherwise be ignored.
     #[error(
-        "unknown field `{field}` (an instrument has laser, receiver, detector and time_offset_ns)"
+        "unknown field `{field}` (an instrument has laser.{{pulse_energy_j, wavelength_m, pulse_sigma_s, waist_mm, center_mm}}, receiver.aperture_diameter_mm, detector.{{efficiency, dark_count_rate_hz, ambient_rate_hz, jitter_sigma_ps, saturation_counts_per_bin}} and time_offset_ns)"
     )]
     UnknownField {
         /// Dotted path of the key, e.g. `detector.gain`.
