@@ -29,10 +29,10 @@ use crate::imaging::recon::{
     ReconSettings,
 };
 use crate::imaging::solvers::{cgls, CellProblem, CglsOptions};
-use crate::imaging::truth::{matching_distance, truth_cells};
 use crate::run::{self, Backend, PreparedRun, RunRequest, SimulateRequest};
 use r3dcgi_drivers::{Dmd, DmdFrame};
 use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
+use r3dcgi_sim::truth::{matching_distance, truth_cells};
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -80,6 +80,7 @@ pub async fn acquire_in_memory(
             offset_ns: 0.0,
             pulse_energy_j: None,
             inject: Vec::new(),
+            true_instrument: None,
         },
         scene: scene_name.to_owned(),
         timing: SimTiming::Fast,
@@ -450,7 +451,12 @@ fn single_thread_pool() -> Result<rayon::ThreadPool> {
 }
 
 fn settings_for(prepared: &PreparedRun, method: Method) -> ReconSettings<'_> {
-    run::recon_settings(&prepared.layout, &prepared.scene, &prepared.spec, method)
+    run::recon_settings(
+        &prepared.layout,
+        prepared.response(),
+        &prepared.spec,
+        method,
+    )
 }
 
 /// The paper's Table 4 cases over its 25 mm field (§3.3), on the paper scene's four depths.
@@ -655,7 +661,12 @@ async fn solver_figures(
         ));
     };
     let distance = matching_distance(&prepared.scene, slice.window.depth_m);
-    let truth = truth_cells(&prepared.layout, &prepared.scene, distance);
+    let truth = truth_cells(
+        prepared.layout.mirror_sets(),
+        prepared.layout.projection(),
+        &prepared.scene,
+        distance,
+    );
     let mut out = BTreeMap::new();
     pool.install(|| {
         for method in [Method::Gi, Method::Cgls, Method::Tv] {

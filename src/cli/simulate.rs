@@ -89,6 +89,7 @@ impl RunArgs {
             offset_ns: self.offset_ns,
             image_size: self.image_size,
             inject: self.inject.clone(),
+            true_instrument: None,
         }
     }
 }

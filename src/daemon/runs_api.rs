@@ -146,31 +146,26 @@ pub fn run_limits(config: &Config) -> RunLimits {
     }
 }
 
-/// What a run is measured with on this daemon: its backend, and the simulator's scene or, on
-/// hardware, no scene at all (only the instrument the reconstruction assumes).
+/// What a run is measured with on this daemon: its backend, the simulator's scene (none on
+/// hardware: nothing in front of a real rig is known, so there is no truth to compare with) and
+/// the nominal instrument: on hardware the configured `[instrument]`, on the simulated backends
+/// the scene's own instrument sections if it has them, else the configured one.
 pub fn run_setup(state: &AppState) -> RunSetup {
     let config = state.config();
-    let scene = match config.backend {
-        Backend::Sim | Backend::Emulated => (*state.runs().scene()).clone(),
-        Backend::Hardware => hardware_instrument_scene(),
+    let (scene, instrument) = match config.backend {
+        Backend::Sim | Backend::Emulated => {
+            let scene = (*state.runs().scene()).clone();
+            let instrument = scene.instrument.unwrap_or(config.instrument);
+            (scene, instrument)
+        }
+        Backend::Hardware => (crate::run::no_scene(), config.instrument),
     };
     RunSetup {
         backend: config.backend,
         scene,
+        instrument: Some(instrument),
         timing: config.sim_timing,
         limits: run_limits(config),
-    }
-}
-
-/// The instrument of a hardware run, as a scene without targets (nothing in front of a real
-/// rig is known to the daemon, so there is no truth to compare with).
-fn hardware_instrument_scene() -> Scene {
-    Scene {
-        name: String::new(),
-        targets: Vec::new(),
-        laser: Default::default(),
-        receiver: Default::default(),
-        detector: Default::default(),
     }
 }
 
@@ -208,7 +203,7 @@ fn parse_request(
         Some(layout) if errors.is_empty() => {
             let prepared = prepare_run(&request, setup, layout).map_err(field_errors)?;
             let mut recorded = request;
-            recorded.pulse_energy_j = Some(prepared.scene.laser.pulse_energy_j);
+            recorded.pulse_energy_j = Some(prepared.nominal.instrument.laser.pulse_energy_j);
             let normalised = serde_json::to_value(&recorded)
                 .map_err(|e| vec![field("", format!("the request cannot be recorded: {e}"))])?;
             Ok(ParsedRequest {
@@ -228,7 +223,7 @@ fn parse_request(
             }
             if !skip.contains(&"pulse_energy_j") {
                 if let Err(e) = checked_pulse_energy(
-                    setup.scene.laser.pulse_energy_j,
+                    &setup.nominal_instrument(),
                     request.pulse_energy_j,
                     &setup.limits,
                 ) {
