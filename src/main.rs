@@ -31,6 +31,9 @@ enum Command {
     Layout(cli::layout::LayoutCommand),
     /// Run a whole simulated acquisition and reconstruction into a run folder.
     Simulate(cli::simulate::SimulateArgs),
+    /// Run one acquisition on the configured rig (hardware or emulated) without the daemon,
+    /// into the same run folder as `simulate`.
+    Acquire(cli::acquire::AcquireArgs),
     /// PicoQuant PTU (TTTR) files: summary and per-pattern histograms.
     Ptu {
         #[command(subcommand)]
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Layout(args) => cli::layout::run(args),
         Command::Simulate(args) => cli::simulate::run(args),
+        Command::Acquire(args) => cli::acquire::run(args),
         Command::Dmd(args) => cli::dmd::run(args),
         Command::Pulser(args) => cli::pulser::run(args),
         Command::Detector(args) => cli::detector::run(args),

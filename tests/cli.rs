@@ -373,3 +373,104 @@ fn devices_lists_what_it_finds_without_failing() {
         }
     }
 }
+
+#[test]
+fn acquire_on_the_emulated_config_writes_a_run_folder_that_reconstruct_reads() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("r3dcgi.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "backend = \"emulated\"\ndata_dir = \"{}\"\n[instrument.laser]\npulse_energy_j = 2e-9\n",
+            dir.path().join("data").display()
+        ),
+    )
+    .expect("write config");
+    let out = dir.path().join("run");
+    let args = [
+        "acquire",
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--scene",
+        "pentagram",
+        "--layout",
+        "cartesian",
+        "--cols",
+        "8",
+        "--rows",
+        "8",
+        "--sampling-ratio",
+        "0.5",
+        "--out",
+        out.to_str().expect("utf-8"),
+        "--json",
+    ];
+    let o = r3dcgi(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).expect("summary JSON");
+    assert_eq!(summary["status"], "succeeded");
+    assert_eq!(summary["backend"], "emulated");
+    assert_eq!(summary["patterns_completed"], 32);
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("spec.json")).expect("spec"))
+            .expect("spec JSON");
+    assert_eq!(spec["backend"], "emulated");
+    assert_eq!(spec["scene_name"], "pentagram");
+    // The configured instrument is the nominal one, the scene having none of its own.
+    assert_eq!(spec["instrument"]["laser"]["pulse_energy_j"], 2e-9);
+    let again = r3dcgi(&["reconstruct", out.to_str().expect("utf-8"), "--json"]);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+}
+
+#[test]
+fn acquire_refuses_the_sim_backend_and_a_rig_a_daemon_holds() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let sim = dir.path().join("sim.toml");
+    std::fs::write(&sim, "backend = \"sim\"\n").expect("write config");
+    let out = dir.path().join("run");
+    let o = r3dcgi(&[
+        "acquire",
+        "--config",
+        sim.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("r3dcgi simulate"));
+
+    // A hardware config whose rig is held (as a daemon on the hardware backend holds it).
+    let hardware = dir.path().join("hardware.toml");
+    std::fs::write(
+        &hardware,
+        format!(
+            "backend = \"hardware\"\ndata_dir = \"{}\"\n[safety]\nemission_permitted = true\n\
+             [devices.dmd]\nselector = \"usb:0451:af33\"\n[devices.pulser]\nselector = \"{}\"\n\
+             [devices.detector]\nselector = \"{}\"\n",
+            data.display(),
+            dir.path().join("no-pulser").display(),
+            dir.path().join("no-detector").display()
+        ),
+    )
+    .expect("write config");
+    let held = r3dcgi::rig_open::lock_rig(&data, "r3dcgi serve").expect("lock");
+    let o = r3dcgi(&[
+        "acquire",
+        "--config",
+        hardware.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("the rig is in use") && stderr.contains("r3dcgi serve"),
+        "{stderr}"
+    );
+    assert!(!out.join("spec.json").exists(), "nothing ran");
+    drop(held);
+}

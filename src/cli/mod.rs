@@ -12,6 +12,7 @@
 //! one object for scripts), and a device failure ends it with exit code 1 and the device's own
 //! error kind and message; bad input ends it with exit code 2 and the name of what is wrong.
 
+pub mod acquire;
 pub mod args;
 pub mod bench;
 pub mod detector;

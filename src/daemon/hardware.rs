@@ -774,6 +774,31 @@ impl HardwareDevices {
         })
     }
 
+    /// Waits until all three devices are connected, for at most `within` (a one-shot command
+    /// that opens the rig and runs at once); past it, the [`HardwareDevices::rig`] refusal that
+    /// names every missing device and its last error.
+    pub async fn wait_connected(&self, within: Duration) -> Result<(), String> {
+        let deadline = Instant::now().checked_add(within);
+        loop {
+            if self.all_connected() {
+                return Ok(());
+            }
+            // Unusable selectors never connect: no point waiting the whole deadline for them.
+            let hopeless = [
+                self.inner.dmd.stopped.load(Ordering::Relaxed) && !self.inner.dmd.is_connected(),
+                self.inner.pulser.stopped.load(Ordering::Relaxed)
+                    && !self.inner.pulser.is_connected(),
+                self.inner.detector.stopped.load(Ordering::Relaxed)
+                    && !self.inner.detector.is_connected(),
+            ]
+            .contains(&true);
+            if hopeless || deadline.is_none_or(|d| Instant::now() >= d) {
+                return self.rig().map(|_| ());
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// Stops the supervisors, for shutdown: nothing is reconnected afterwards. Connected
     /// drivers stay in place, so the caller's final make-safe still reaches them.
     pub fn shutdown(&self) {

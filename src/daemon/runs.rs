@@ -1036,8 +1036,9 @@ fn state_payload(view: &RunView) -> serde_json::Value {
     })
 }
 
-/// The interlock: the config flag, then the input file if one is configured.
-fn interlock_check(config: &Config) -> Result<(), String> {
+/// The interlock: the config flag, then the input file if one is configured (the daemon asks it
+/// before a run and between patterns; so does `r3dcgi acquire`).
+pub fn interlock_check(config: &Config) -> Result<(), String> {
     if !config.safety.emission_permitted_for(config.backend) {
         return Err("emission is not permitted: safety.emission_permitted is false".into());
     }

@@ -7,7 +7,7 @@ use super::request::{prepare, SimulateRequest};
 use super::results::write_results;
 use super::rig::open_rig;
 use super::spec::Summary;
-use crate::acquire::acquire;
+use crate::acquire::{acquire_with, RunControl};
 use crate::daemon::hardware::HardwareDevices;
 use crate::error::{Error, Result};
 use r3dcgi_sim::Scene;
@@ -26,20 +26,22 @@ pub async fn simulate(
 ) -> Result<Summary> {
     let scene = Scene::load(&req.scene)?;
     let prepared = prepare(req, scene)?;
-    run_prepared(prepared, None, &req.out, stop, progress).await
+    run_prepared(prepared, None, &req.out, stop, progress, &|| Ok(())).await
 }
 
 /// Runs a prepared run on the rig of its backend ([`open_rig`]; `hardware` holds the devices of
 /// the hardware backend) and writes the whole run folder into `out`: the spec before the first
 /// pattern, then the raw data, the reconstruction and the summary. Setting `stop` ends the
 /// acquisition early with status `interrupted`; the rig is made safe and what was measured is
-/// kept, as on every other way out of the engine.
+/// kept, as on every other way out of the engine. `permit` is asked before the laser is armed
+/// and between patterns (the interlock); a refusal fails the run safely.
 pub async fn run_prepared(
     mut prepared: PreparedRun,
     hardware: Option<&HardwareDevices>,
     out: &Path,
     stop: Arc<AtomicBool>,
     progress: impl FnMut(usize, usize) + Send,
+    permit: &(dyn Fn() -> std::result::Result<(), String> + Sync),
 ) -> Result<Summary> {
     let t_start = Instant::now();
     let (mut rig, emulated) = open_rig(&prepared, hardware).await?.into_parts();
@@ -49,9 +51,16 @@ pub async fn run_prepared(
     let m = prepared.plan.patterns;
     let mut progress = progress;
     let t_acq = Instant::now();
-    let outcome = acquire(&mut rig, &prepared.layout, &prepared.plan, stop, |i, _| {
-        progress(i + 1, m)
-    })
+    let control = RunControl::with_flag(stop);
+    let mut sink = |i: usize, _: &r3dcgi_drivers::Histogram| progress(i + 1, m);
+    let outcome = acquire_with(
+        &mut rig,
+        &prepared.layout,
+        &prepared.plan,
+        &control,
+        &mut sink,
+        permit,
+    )
     .await;
     let simulate_s = t_acq.elapsed().as_secs_f64();
     drop(rig);
