@@ -384,3 +384,19 @@ fn simulate_takes_a_true_instrument_file_and_names_a_bad_field() {
         "{err}"
     );
 }
+
+#[test]
+fn the_daemon_runs_with_its_configured_instrument() {
+    use r3dcgi::daemon::{runs_api::run_setup, AppState, Config};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut config = Config {
+        data_dir: dir.path().to_path_buf(),
+        ..Config::default()
+    };
+    config.instrument.laser.waist_mm = 18.75;
+    config.instrument.time_offset_s = 0.4e-9;
+    let state = AppState::open(config.clone()).expect("state");
+    let setup = run_setup(&state);
+    assert_eq!(setup.instrument, Some(config.instrument));
+    assert_eq!(setup.nominal_instrument(), config.instrument);
+}
