@@ -1,6 +1,7 @@
 //! The library's error type: every failure names what is wrong and carries a stable kind.
 
 use crate::imaging::layout::LayoutError;
+use r3dcgi_instrument::InstrumentError;
 use r3dcgi_sim::physics::PhysicsError;
 use r3dcgi_sim::scene::SceneError;
 use std::path::Path;
@@ -14,6 +15,9 @@ pub enum Error {
     /// The scene could not be loaded.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// An instrument (file or request section) could not be read.
+    #[error(transparent)]
+    Instrument(#[from] InstrumentError),
     /// The scene does not fit the acquisition (e.g. a return outside the histogram window).
     #[error(transparent)]
     Physics(#[from] PhysicsError),
@@ -56,6 +60,7 @@ impl Error {
         match self {
             Error::Layout(_) => "invalid-layout",
             Error::Scene(e) => e.kind(),
+            Error::Instrument(e) => e.kind(),
             Error::Physics(e) => e.kind(),
             Error::Invalid { .. } => "invalid-input",
             Error::Io { .. } => "io",

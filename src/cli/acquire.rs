@@ -83,11 +83,12 @@ pub fn run(args: AcquireArgs) -> ExitCode {
         Ok(l) => l,
         Err(e) => return usage_error(format!("invalid `{}`: {}", e.field, e.message)),
     };
-    let instrument = scene.instrument.unwrap_or(config.instrument);
+    // As the daemon: the configured `[instrument]` is the nominal one (an emulated scene's own
+    // instrument sections make the emulated rig's true instrument).
     let setup = RunSetup {
         backend: config.backend,
         scene,
-        instrument: Some(instrument),
+        instrument: Some(config.instrument),
         timing: config.sim_timing,
         limits,
     };

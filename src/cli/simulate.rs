@@ -14,6 +14,7 @@ use r3dcgi::run::{
     self, RunRequest, SimulateRequest, Summary, DEFAULT_BINS, DEFAULT_BIN_WIDTH_S,
     DEFAULT_IMAGE_SIZE,
 };
+use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::SimTiming;
 use std::future::Future;
 use std::path::{Path, PathBuf};
@@ -109,6 +110,11 @@ pub struct SimulateArgs {
     /// emulators of the D4100, the BNC 575 and the histogram-frame detector).
     #[arg(long, value_enum, default_value = "sim")]
     backend: BackendArg,
+    /// The simulated rig's true instrument: an instrument JSON file (`laser`, `receiver`,
+    /// `detector`, `time_offset_ns`). The reconstruction still assumes the nominal one (the
+    /// scene file's instrument sections, else the default), so the two can differ on purpose.
+    #[arg(long, value_name = "FILE")]
+    true_instrument: Option<PathBuf>,
 }
 
 /// Simulates the run behind a progress bar; Ctrl-C ends it early, keeping what was measured.
@@ -117,8 +123,16 @@ pub fn run(args: SimulateArgs) -> ExitCode {
         Ok(s) => s,
         Err(e) => return usage_error(e),
     };
+    let true_instrument = match args.true_instrument.as_deref().map(Instrument::from_file) {
+        None => None,
+        Some(Ok(i)) => Some(i),
+        Some(Err(e)) => return usage_error(format!("--true-instrument: {e}")),
+    };
     let req = SimulateRequest {
-        run: args.run.request(layout),
+        run: RunRequest {
+            true_instrument,
+            ..args.run.request(layout)
+        },
         scene: args.scene.clone(),
         timing: match args.sim_timing {
             TimingArg::Fast => SimTiming::Fast,

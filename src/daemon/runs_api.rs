@@ -148,22 +148,18 @@ pub fn run_limits(config: &Config) -> RunLimits {
 
 /// What a run is measured with on this daemon: its backend, the simulator's scene (none on
 /// hardware: nothing in front of a real rig is known, so there is no truth to compare with) and
-/// the nominal instrument: on hardware the configured `[instrument]`, on the simulated backends
-/// the scene's own instrument sections if it has them, else the configured one.
+/// the nominal instrument, the configured `[instrument]` (on the simulated backends a scene's
+/// own instrument sections make the simulated rig's true instrument).
 pub fn run_setup(state: &AppState) -> RunSetup {
     let config = state.config();
-    let (scene, instrument) = match config.backend {
-        Backend::Sim | Backend::Emulated => {
-            let scene = (*state.runs().scene()).clone();
-            let instrument = scene.instrument.unwrap_or(config.instrument);
-            (scene, instrument)
-        }
-        Backend::Hardware => (crate::run::no_scene(), config.instrument),
+    let scene = match config.backend {
+        Backend::Sim | Backend::Emulated => (*state.runs().scene()).clone(),
+        Backend::Hardware => crate::run::no_scene(),
     };
     RunSetup {
         backend: config.backend,
         scene,
-        instrument: Some(instrument),
+        instrument: Some(config.instrument),
         timing: config.sim_timing,
         limits: run_limits(config),
     }

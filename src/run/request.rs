@@ -72,11 +72,10 @@ pub struct RunRequest {
     /// `FAULT@PATTERN`.
     #[serde(default)]
     pub inject: Vec<String>,
-    /// The instrument that generates the data on the simulated backends, when it differs from
-    /// the nominal one the reconstruction assumes (instrument-file JSON: `laser`, `receiver`,
-    /// `detector`, `time_offset_ns`); default: the nominal one. Refused on hardware, whose
-    /// true instrument is the rig itself.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// The simulated rig's true instrument, when it should differ from the nominal one the
+    /// reconstruction assumes (the instrument JSON form: `laser`, `receiver`, `detector`,
+    /// `time_offset_ns`, every field optional); `sim` and `emulated` backends only.
+    #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub true_instrument: Option<Instrument>,
 }
@@ -478,10 +477,10 @@ pub fn noise_seed(seed: u64) -> u64 {
 pub struct RunSetup {
     /// Which devices measure it.
     pub backend: Backend,
-    /// The simulated backends: the scene the devices see. Hardware: [`no_scene`].
+    /// The simulated backends: the scene the devices see. Hardware: no targets.
     pub scene: Scene,
-    /// The nominal instrument, if the rig has one configured (the daemon's `[instrument]`);
-    /// `None`: the scene's instrument sections, else the default instrument.
+    /// The nominal instrument (the daemon's `[instrument]`); `None`: the scene file's instrument
+    /// sections, else the default instrument.
     pub instrument: Option<Instrument>,
     /// Timing of the simulated devices (recorded, unused on hardware).
     pub timing: SimTiming,
@@ -490,10 +489,12 @@ pub struct RunSetup {
 }
 
 impl RunSetup {
-    /// The instrument the run's reconstruction assumes (before the request's pulse energy).
+    /// The nominal instrument of runs on this setup: its own, else the scene's sections, else
+    /// the default.
     pub fn nominal_instrument(&self) -> Instrument {
         self.instrument
-            .unwrap_or_else(|| self.scene.instrument_or_default())
+            .or(self.scene.instrument)
+            .unwrap_or_default()
     }
 }
 
@@ -518,13 +519,13 @@ pub struct PreparedRun {
     pub layout: Layout,
     /// The scene: its targets (simulated backends; none on hardware).
     pub scene: Scene,
-    /// Faults injected into the simulated or emulated devices.
-    pub faults: Vec<Injection>,
     /// The nominal instrument's response: what the reconstruction assumes.
     pub nominal: NominalResponse,
     /// The true instrument of a simulated rig (what the forward model is built with); `None` on
     /// hardware.
     pub true_instrument: Option<Instrument>,
+    /// Faults injected into the simulated or emulated devices.
+    pub faults: Vec<Injection>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
 }
@@ -571,33 +572,35 @@ pub fn prepare_run(
         errors.push(e);
         0
     });
-    // The nominal instrument: the setup's (the daemon's `[instrument]`), else the scene file's
-    // sections, else the default. The simulated rig's true instrument is the nominal one; a
-    // hardware rig's true instrument is whatever it is, and not known here.
+    let hardware = setup.backend == Backend::Hardware;
+    // The nominal instrument is what the reconstruction assumes and the laser the limits are
+    // checked on; the true one is what a simulated rig really is: the request's, else (when the
+    // nominal one comes from the setup, i.e. the daemon's config) the scene file's sections,
+    // else the nominal one.
     let mut nominal = setup.nominal_instrument();
+    let scene = setup.scene;
+    let mut true_instrument = req
+        .true_instrument
+        .or(setup.instrument.and(scene.instrument))
+        .unwrap_or(nominal);
     match checked_pulse_energy(&nominal, req.pulse_energy_j, &setup.limits) {
-        Ok(e) => nominal.laser.pulse_energy_j = e,
+        Ok(e) => {
+            nominal.laser.pulse_energy_j = e;
+            // The declared energy is what the laser fires, unless the request says what the
+            // simulated rig really is.
+            if req.true_instrument.is_none() {
+                true_instrument.laser.pulse_energy_j = e;
+            }
+        }
         Err(e) => errors.push(e),
     }
-    let hardware = setup.backend == Backend::Hardware;
     if hardware && req.true_instrument.is_some() {
         errors.push(InvalidField::new(
             "true_instrument",
-            "a hardware run's true instrument is the rig itself; true_instrument is for the sim \
-             and emulated backends",
+            "only a simulated rig (backend sim or emulated) has a true instrument to set; on hardware the rig is the truth",
         ));
     }
-    let true_instrument = if hardware {
-        None
-    } else {
-        let mut truth = req.true_instrument.unwrap_or(nominal);
-        // The request's pulse energy is what the laser emits, on the true instrument too.
-        if let Some(e) = req.pulse_energy_j {
-            truth.laser.pulse_energy_j = e;
-        }
-        Some(truth)
-    };
-    let scene = setup.scene;
+    let true_instrument = (!hardware).then_some(true_instrument);
     if !errors.is_empty() {
         return Err(errors);
     }
@@ -647,9 +650,9 @@ pub fn prepare_run(
         backend: setup.backend,
         layout,
         scene,
-        faults,
         nominal: NominalResponse::new(nominal),
         true_instrument,
+        faults,
         plan,
     })
 }
