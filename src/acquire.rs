@@ -10,17 +10,17 @@
 //! failure, stop or the end of the run the rig is made safe (laser disarmed, DMD parked), and
 //! everything measured up to then is kept.
 //!
-//! A simulated DMD that holds the run's pattern sequence itself
-//! ([`r3dcgi_sim::devices::PatternSequence`]) gets no frames: it is parked once to rewind, then
-//! shows pattern m at its m-th mirror reset, and drawing 1024 x 768 frames nobody reads is
-//! skipped.
+//! A DMD with the pattern-sequence capability ([`Dmd::pattern_sequence`], e.g. the simulated
+//! one holding [`r3dcgi_sim::devices::PatternSequence`]) that holds exactly the plan's sequence
+//! gets no frames: it is parked once to rewind, then shows pattern m at its m-th mirror reset,
+//! and drawing 1024 x 768 frames nobody reads is skipped.
 
 use crate::imaging::layout::Layout;
 use crate::imaging::patterns::{pattern_bits, render_frame, PatternFamily, PatternSet};
 use r3dcgi_drivers::{
-    BinSettings, DeviceRole, Dmd, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig, SafetyReport,
+    BinSettings, DeviceRole, Dmd, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig,
+    SafetyReport, SequenceKey,
 };
-use r3dcgi_sim::devices::PATTERN_SEQUENCE_SETTING;
 use serde::Serialize;
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
@@ -222,19 +222,21 @@ impl Deadlines {
     }
 }
 
-/// The key under which a simulated DMD that holds `plan`'s patterns over `cells` cells describes
-/// its sequence (see [`r3dcgi_sim::devices::PatternSequence`]).
-pub fn pattern_sequence_key(plan: &AcquisitionPlan, cells: usize) -> String {
-    format!("{:?}/seed {}/{cells} cells", plan.family, plan.seed)
+/// The key of the sequence `plan` projects over `cells` cells: what a DMD with the
+/// pattern-sequence capability must hold for the engine to skip the frames (see
+/// [`r3dcgi_sim::devices::PatternSequence`]).
+pub fn pattern_sequence_key(plan: &AcquisitionPlan, cells: usize) -> SequenceKey {
+    SequenceKey {
+        family: plan.family.as_str().to_owned(),
+        seed: plan.seed,
+        cells,
+    }
 }
 
 /// Whether `dmd` holds this run's patterns itself, so that no frame need be drawn or uploaded:
-/// only when the sequence it describes is exactly the one the plan would generate.
-fn holds_sequence(dmd: &dyn Dmd, key: &str) -> bool {
-    dmd.describe()
-        .settings
-        .iter()
-        .any(|s| s.name == PATTERN_SEQUENCE_SETTING && s.value.as_str() == Some(key))
+/// only when the sequence its capability names is exactly the one the plan would generate.
+fn holds_sequence(dmd: &dyn Dmd, key: &SequenceKey) -> bool {
+    dmd.pattern_sequence().is_some_and(|c| &c.key == key)
 }
 
 /// Why a step did not complete.

@@ -830,8 +830,7 @@ async fn the_hardware_backend_starts_without_its_devices_and_refuses_runs_until_
     let sel = |s: &str| {
         Some(r3dcgi::daemon::config::DeviceSelector {
             selector: s.to_owned(),
-            baud: None,
-            model: None,
+            ..Default::default()
         })
     };
     c.devices.dmd = sel("usb:0451:af33");

@@ -31,8 +31,7 @@ const BNC: Dialect = Dialect::Bnc575 { echo: false };
 fn selector(s: &str) -> Option<DeviceSelector> {
     Some(DeviceSelector {
         selector: s.to_owned(),
-        baud: None,
-        model: None,
+        ..Default::default()
     })
 }
 

@@ -41,6 +41,35 @@ impl DmdError {
     }
 }
 
+/// Which pattern sequence a DMD holds: the family's name, the seed and the cells per pattern.
+/// Two sequences with the same key show the same patterns in the same order.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct SequenceKey {
+    /// The pattern family, by the name the run spec uses (e.g. `bernoulli`).
+    pub family: String,
+    /// The pattern seed.
+    pub seed: u64,
+    /// Cells per pattern.
+    pub cells: usize,
+}
+
+impl std::fmt::Display for SequenceKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/seed {}/{} cells", self.family, self.seed, self.cells)
+    }
+}
+
+/// The optional capability of a DMD that holds a run's pattern sequence itself, as a DLP
+/// controller holds a pre-stored sequence: after a [`Dmd::park`] the m-th mirror reset
+/// ([`Dmd::show_loaded`]) shows pattern m of the sequence, and no frame need be uploaded.
+/// A [`Dmd::load_frame`] takes over until the next park, so an engine whose plan is another
+/// sequence just uploads its frames.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PatternSequenceCapability {
+    /// The sequence held.
+    pub key: SequenceKey,
+}
+
 /// A DMD: frames are loaded into its memory, then a mirror reset makes the mirrors show them.
 ///
 /// Loading and showing are separate because the real device double-buffers: frame m+1 can be
@@ -71,6 +100,11 @@ pub trait Dmd: Send {
     /// still show the previous frame, so whatever was measured since the stage is not valid.
     async fn confirm_shown(&mut self) -> Result<(), DmdError> {
         Ok(())
+    }
+    /// The pattern sequence this DMD holds, if it has that capability (see
+    /// [`PatternSequenceCapability`]). Real DMDs driven frame by frame have none.
+    fn pattern_sequence(&self) -> Option<PatternSequenceCapability> {
+        None
     }
 }
 

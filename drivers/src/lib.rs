@@ -6,6 +6,7 @@
 //! engine can react to the class of failure (retry a timeout, give up on a disconnect) while the
 //! message keeps the device's own detail.
 
+pub mod conformance;
 pub mod d4100;
 pub mod describe;
 pub mod detector;
@@ -22,7 +23,7 @@ pub mod usb;
 
 pub use describe::{DeviceInfo, DeviceRole, Setting};
 pub use detector::{BinSettings, BucketDetector, DetectorError, Histogram};
-pub use dmd::{Dmd, DmdError, Projection};
+pub use dmd::{Dmd, DmdError, PatternSequenceCapability, Projection, SequenceKey};
 pub use error::ErrorKind;
 pub use pulser::{EmissionStatus, Pulser, PulserError, PulserSettings, TriggerSource};
 pub use r3dcgi_firmware_protocols::{DmdFrame, MirrorRun, MirrorSet, DMD_COLS, DMD_ROWS};

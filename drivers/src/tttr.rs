@@ -108,7 +108,9 @@ impl TttrOptions {
         }
     }
 
-    fn validate(&self) -> Result<(), DetectorError> {
+    /// Checks every option, naming the first bad one; the sources check again when opened, so
+    /// a config can be refused before anything is opened.
+    pub fn validate(&self) -> Result<(), DetectorError> {
         let bad = |setting: &str, message: String| {
             Err(DetectorError::InvalidSetting {
                 setting: setting.to_owned(),

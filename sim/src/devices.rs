@@ -8,17 +8,14 @@ use crate::physics::{ForwardModel, Illumination};
 use async_trait::async_trait;
 use r3dcgi_drivers::{
     BinSettings, BucketDetector, DetectorError, DeviceInfo, DeviceRole, Dmd, DmdError, DmdFrame,
-    EmissionStatus, Histogram, Pulser, PulserError, PulserSettings, Rig, Setting, TriggerSource,
+    EmissionStatus, Histogram, PatternSequenceCapability, Pulser, PulserError, PulserSettings, Rig,
+    SequenceKey, Setting, TriggerSource,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
-
-/// Name of the [`Setting`] a simulated DMD that holds a pattern sequence describes it under; its
-/// value is the sequence's key (see [`PatternSequence`]).
-pub const PATTERN_SEQUENCE_SETTING: &str = "pattern_sequence";
 
 /// Writes pattern `m`'s cells, bit-packed (bit `c % 64` of word `c / 64`), into the slice given.
 pub type PatternGenerator = Arc<dyn Fn(u64, &mut [u64]) + Send + Sync>;
@@ -28,11 +25,12 @@ pub type PatternGenerator = Arc<dyn Fn(u64, &mut [u64]) + Send + Sync>;
 /// first. The engine then need not draw and upload a 1024 x 768 frame per pattern only for the
 /// simulation to read the cells back out of it.
 ///
-/// The key names the sequence (family, seed, cells); an engine uses the sequence only when the
-/// key the DMD describes is the one its own plan would produce, and uploads frames otherwise.
+/// The key names the sequence (family, seed, cells); the simulated DMD offers it through the
+/// typed [`Dmd::pattern_sequence`] capability, and an engine uses the sequence only when that
+/// key is the one its own plan would produce, uploading frames otherwise.
 #[derive(Clone)]
 pub struct PatternSequence {
-    key: String,
+    key: SequenceKey,
     cells: usize,
     generate: PatternGenerator,
 }
@@ -47,17 +45,17 @@ impl std::fmt::Debug for PatternSequence {
 }
 
 impl PatternSequence {
-    /// A sequence named `key` over `cells` cells, pattern `m` written by `generate`.
-    pub fn new(key: impl Into<String>, cells: usize, generate: PatternGenerator) -> Self {
+    /// The sequence `key` over `cells` cells, pattern `m` written by `generate`.
+    pub fn new(key: SequenceKey, cells: usize, generate: PatternGenerator) -> Self {
         Self {
-            key: key.into(),
+            key,
             cells,
             generate,
         }
     }
 
-    /// The name the DMD describes the sequence under.
-    pub fn key(&self) -> &str {
+    /// Which sequence this is.
+    pub fn key(&self) -> &SequenceKey {
         &self.key
     }
 
@@ -119,6 +117,8 @@ struct World {
     acquiring: Option<Acquisition>,
     noise_seed: u64,
     pulses_emitted: u64,
+    /// Bursts fired so far: the pattern index of the simulated devices' injected faults.
+    bursts: u64,
     sequence: Option<PatternSequence>,
     /// The sequence pattern the next mirror reset shows.
     cursor: u64,
@@ -176,6 +176,7 @@ impl SimWorld {
                 acquiring: None,
                 noise_seed,
                 pulses_emitted: 0,
+                bursts: 0,
                 sequence: None,
                 cursor: 0,
                 frame_mode: false,
@@ -199,9 +200,9 @@ impl SimWorld {
             .push(hook);
     }
 
-    /// The same world with faults for the simulated devices (only
-    /// [`Fault::EnginePanic`](crate::faults::Fault::EnginePanic) acts on them; the emulators take
-    /// their own plan).
+    /// The same world with faults for the simulated devices (those for which
+    /// [`Fault::acts_on_simulated_devices`](crate::faults::Fault::acts_on_simulated_devices)
+    /// holds; the emulators take their own plan).
     pub fn with_faults(mut self, faults: crate::faults::FaultPlan) -> Self {
         self.faults = faults;
         self
@@ -224,6 +225,12 @@ impl SimWorld {
             w.cursor = 0;
         }
         Ok(self)
+    }
+
+    /// Whether `fault` is due now, counting patterns as the bursts fired so far.
+    fn injected(&self, fault: crate::faults::Fault) -> bool {
+        let bursts = self.lock().bursts;
+        self.faults.due(&[fault], bursts).is_some()
     }
 
     fn lock(&self) -> MutexGuard<'_, World> {
@@ -323,6 +330,7 @@ impl SimWorld {
         let mut guard = self.lock();
         let w = &mut *guard;
         w.pulses_emitted += u64::from(pulses);
+        w.bursts += 1;
         if let (Some(ill), Some(a)) = (&w.shown, w.acquiring.as_mut()) {
             // Noise of pattern m comes from stream m alone, so every backend that fires the same
             // pulses at the same mirrors records the same counts.
@@ -382,13 +390,10 @@ pub struct SimDmd {
 impl Dmd for SimDmd {
     fn describe(&self) -> DeviceInfo {
         let w = self.world.lock();
-        let mut settings = vec![
+        let settings = vec![
             Setting::plain("parked", w.parked),
             Setting::plain("frame_loaded", w.loaded.is_some()),
         ];
-        if let Some(seq) = &w.sequence {
-            settings.push(Setting::plain(PATTERN_SEQUENCE_SETTING, seq.key.as_str()));
-        }
         DeviceInfo {
             role: DeviceRole::Dmd,
             backend: "sim".into(),
@@ -412,8 +417,23 @@ impl Dmd for SimDmd {
     }
 
     async fn park(&mut self) -> Result<(), DmdError> {
+        if self.world.injected(crate::faults::Fault::ParkTimeout) {
+            return Err(DmdError::Timeout {
+                operation: "park".into(),
+            });
+        }
         self.world.mirrors_park();
         Ok(())
+    }
+
+    fn pattern_sequence(&self) -> Option<PatternSequenceCapability> {
+        self.world
+            .lock()
+            .sequence
+            .as_ref()
+            .map(|seq| PatternSequenceCapability {
+                key: seq.key.clone(),
+            })
     }
 }
 
@@ -479,6 +499,11 @@ impl Pulser for SimPulser {
     }
 
     async fn disarm(&mut self) -> Result<(), PulserError> {
+        if self.world.injected(crate::faults::Fault::DisarmTimeout) {
+            return Err(PulserError::Timeout {
+                operation: "disarm".into(),
+            });
+        }
         self.world.lock().armed = false;
         Ok(())
     }
@@ -554,6 +579,11 @@ impl BucketDetector for SimDetector {
     }
 
     async fn configure(&mut self, bins: &BinSettings) -> Result<(), DetectorError> {
+        if self.world.injected(crate::faults::Fault::ConfigureTimeout) {
+            return Err(DetectorError::Timeout {
+                operation: "configure".into(),
+            });
+        }
         bins.validate()?;
         let w = self.world.lock();
         // The physics was precomputed for one time axis; a different one would silently
@@ -702,7 +732,11 @@ mod tests {
     /// Pattern m of the test sequence: cell 0 lit on even m, cell 1 on every third.
     fn test_sequence(cells: usize) -> PatternSequence {
         PatternSequence::new(
-            "test/seed 0",
+            SequenceKey {
+                family: "test".into(),
+                seed: 0,
+                cells,
+            },
             cells,
             Arc::new(|m: u64, out: &mut [u64]| {
                 out.fill(0);
@@ -731,14 +765,9 @@ mod tests {
             .with_pattern_sequence(test_sequence(2))
             .expect("sequence");
         let mut rig = world.rig();
-        let key = rig
-            .dmd
-            .describe()
-            .settings
-            .into_iter()
-            .find(|s| s.name == PATTERN_SEQUENCE_SETTING)
-            .map(|s| s.value);
-        assert_eq!(key, Some(serde_json::json!("test/seed 0")));
+        let held = rig.dmd.pattern_sequence().map(|c| c.key);
+        assert_eq!(held, Some(test_sequence(2).key().clone()));
+        assert_eq!(held.map(|k| k.seed), Some(0));
         let frame_of = |m: u64| {
             let mut bits = [0u64];
             (test_sequence(2).generate)(m, &mut bits);

@@ -39,11 +39,21 @@ pub enum Fault {
     /// daemon's panic path (rig made safe, stored histograms kept) can be exercised. Simulated
     /// backend only.
     EnginePanic,
+    /// The simulated pulser does not complete one disarm: it answers with the timeout a serial
+    /// driver reports when the unit's reply never comes, and the outputs stay as they were.
+    /// Simulated backend only; the pattern is the number of bursts fired so far.
+    DisarmTimeout,
+    /// The simulated DMD does not complete one park (a timeout, mirrors unchanged). Simulated
+    /// backend only; the pattern is the number of bursts fired so far.
+    ParkTimeout,
+    /// The simulated detector does not complete one configure (a timeout, axis unchanged).
+    /// Simulated backend only; the pattern is the number of bursts fired so far.
+    ConfigureTimeout,
 }
 
 impl Fault {
     /// Every fault with its command-line name.
-    pub const ALL: [(Fault, &'static str); 13] = [
+    pub const ALL: [(Fault, &'static str); 16] = [
         (Fault::UsbDisconnect, "usb-disconnect"),
         (Fault::UsbTimeout, "usb-timeout"),
         (Fault::UsbStall, "usb-stall"),
@@ -57,6 +67,9 @@ impl Fault {
         (Fault::FrameSaturate, "frame-saturate"),
         (Fault::FrameTimeout, "frame-timeout"),
         (Fault::EnginePanic, "engine-panic"),
+        (Fault::DisarmTimeout, "disarm-timeout"),
+        (Fault::ParkTimeout, "park-timeout"),
+        (Fault::ConfigureTimeout, "configure-timeout"),
     ];
 
     /// Names the detector faults had before the detector protocol was named: the faults were
@@ -85,6 +98,17 @@ impl Fault {
             .iter()
             .find(|(f, _)| *f == self)
             .map_or("unknown", |(_, n)| n)
+    }
+
+    /// Whether the fault acts on the simulated devices (the others act on the emulators).
+    pub fn acts_on_simulated_devices(self) -> bool {
+        matches!(
+            self,
+            Fault::EnginePanic
+                | Fault::DisarmTimeout
+                | Fault::ParkTimeout
+                | Fault::ConfigureTimeout
+        )
     }
 
     /// Whether the fault lasts once it has happened.

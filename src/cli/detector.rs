@@ -253,7 +253,7 @@ async fn run_on(args: &DetectorArgs, report: &mut Report) -> Result<(), Failure>
         let sel = r3dcgi::daemon::config::DeviceSelector {
             selector: selector.to_owned(),
             baud: args.baud,
-            model: None,
+            ..Default::default()
         };
         let (port, baud) = rig_open::detector_plan(&sel)
             .map_err(|e| Failure::Usage(format!("--selector: {e}")))?;

@@ -244,6 +244,7 @@ async fn run_on(args: &PulserArgs, report: &mut Report) -> Result<(), Failure> {
             selector: port.to_owned(),
             baud: args.baud,
             model: Some(args.model.config_name().to_owned()),
+            ..Default::default()
         };
         let (port, _, baud) =
             rig_open::pulser_plan(&sel).map_err(|e| Failure::Usage(format!("--port: {e}")))?;

@@ -6,11 +6,14 @@
 //! (for a laser limit, a silent default would be a safety problem).
 
 use r3dcgi_drivers::serial::SerialSelector;
+use r3dcgi_drivers::tttr::TttrOptions;
+use r3dcgi_drivers::DetectorError;
 use r3dcgi_sim::SimTiming;
 use serde::Deserialize;
 use std::fmt;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 /// Address the daemon listens on without a `bind` key: loopback only, so a fresh install is not
 /// reachable from the network.
@@ -194,14 +197,13 @@ impl SafetyConfig {
 }
 
 /// Where a real device is found: `usb:VID:PID[:SERIAL]` (hex ids) or a device path, the syntax
-/// of [`SerialSelector`]; the DMD must be a `usb:` selector.
-///
-/// Parsed and validated now so configs written for the rig stay valid; the daemon does not open
-/// real devices yet.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+/// of [`SerialSelector`]; the DMD must be a `usb:` selector. A detector may instead be a TTTR
+/// source (see [`DetectorKind::Tttr`]), with the TTTR keys below.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DeviceSelector {
-    /// `usb:0451:af33`, `usb:0403:6001:A1B2C3` or `/dev/ttyUSB0`.
+    /// `usb:0451:af33`, `usb:0403:6001:A1B2C3`, `/dev/ttyUSB0`; for a TTTR detector a PTU file,
+    /// `/dev/stdin` or `tcp://HOST:PORT`, optionally written `tttr:...`.
     pub selector: String,
     /// Serial line speed (serial devices; default: the model's factory setting).
     #[serde(default)]
@@ -209,6 +211,178 @@ pub struct DeviceSelector {
     /// The pulse generator's command set: `bnc575` (default) or `dg645`. Pulser only.
     #[serde(default)]
     pub model: Option<String>,
+    /// Which detector this is: `histogram-frame` (default) or `tttr`. Detector only; a
+    /// `tttr:` selector implies `tttr`.
+    #[serde(default)]
+    pub kind: Option<DetectorKind>,
+    /// TTTR: marker inputs that start a pattern, as a mask in 1..=15 (bit `i` is marker input
+    /// `i + 1`; the DMD's pattern trigger is wired to one of them). Default 1.
+    #[serde(default)]
+    pub marker_mask: Option<u8>,
+    /// TTTR: marker inputs that end a pattern before the next starts, a mask in 0..=15 sharing
+    /// no bit with `marker_mask`. Default 0 (none).
+    #[serde(default)]
+    pub end_marker_mask: Option<u8>,
+    /// TTTR: detector channels to bin, bit `c` for stored channel `c`. Default: all.
+    #[serde(default)]
+    pub channel_mask: Option<u64>,
+    /// TTTR: how long opening, reading the header or one pattern may wait for data, in
+    /// milliseconds. Default 5000.
+    #[serde(default)]
+    pub read_deadline_ms: Option<u64>,
+    /// TTTR: header bytes read before giving up on finding its end, bytes. Default 4 MiB.
+    #[serde(default)]
+    pub max_header_bytes: Option<usize>,
+    /// TTTR: completed histograms kept for the engine, patterns. Default 1024.
+    #[serde(default)]
+    pub buffered_patterns: Option<usize>,
+}
+
+/// The kinds of bucket detector the daemon can drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DetectorKind {
+    /// The histogram-frame detector on a serial port (`usb:VID:PID[:SERIAL]` or a path).
+    HistogramFrame,
+    /// A PicoQuant T3 TTTR stream (PTU): a file, a pipe (`/dev/stdin`) or `tcp://HOST:PORT`
+    /// from the acquisition PC, cut into patterns at the DMD's trigger markers.
+    Tttr,
+}
+
+/// Where the configured detector's data comes from, resolved and checked.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DetectorSource {
+    /// A histogram-frame detector on a serial port.
+    HistogramFrame {
+        /// The port.
+        port: SerialSelector,
+        /// Configured line speed (`None`: the detector's factory one).
+        baud: Option<u32>,
+    },
+    /// A TTTR stream.
+    Tttr {
+        /// A path or `tcp://HOST:PORT`, without the `tttr:` prefix.
+        source: String,
+        /// How the stream is cut into patterns and how long reads wait.
+        options: TttrOptions,
+    },
+}
+
+/// The keys only a TTTR detector takes, as spelled in the file.
+const TTTR_KEYS: [&str; 6] = [
+    "marker_mask",
+    "end_marker_mask",
+    "channel_mask",
+    "read_deadline_ms",
+    "max_header_bytes",
+    "buffered_patterns",
+];
+
+impl DeviceSelector {
+    fn tttr_keys_set(&self) -> Vec<&'static str> {
+        let set = [
+            self.marker_mask.is_some(),
+            self.end_marker_mask.is_some(),
+            self.channel_mask.is_some(),
+            self.read_deadline_ms.is_some(),
+            self.max_header_bytes.is_some(),
+            self.buffered_patterns.is_some(),
+        ];
+        TTTR_KEYS
+            .iter()
+            .zip(set)
+            .filter_map(|(k, s)| s.then_some(*k))
+            .collect()
+    }
+
+    /// This selector read as the `[devices.detector]` section: which kind of detector, where
+    /// its data comes from, and (TTTR) the stream options. Errors name the key, dotted under
+    /// `field` (e.g. `devices.detector`).
+    pub fn detector_source(&self, field: &str) -> Result<DetectorSource, ConfigError> {
+        let prefixed = crate::rig_open::tttr_spec(&self.selector)
+            .map_err(|m| ConfigError::invalid(format!("{field}.selector"), m))?;
+        let kind = match (self.kind, prefixed) {
+            (Some(DetectorKind::HistogramFrame), Some(_)) => {
+                return Err(ConfigError::invalid(
+                    format!("{field}.kind"),
+                    format!(
+                        "`histogram-frame` does not read a TTTR source, but the selector is `{}`",
+                        self.selector
+                    ),
+                ))
+            }
+            (Some(k), _) => k,
+            (None, Some(_)) => DetectorKind::Tttr,
+            (None, None) => DetectorKind::HistogramFrame,
+        };
+        match kind {
+            DetectorKind::HistogramFrame => {
+                if let Some(key) = self.tttr_keys_set().first() {
+                    return Err(ConfigError::invalid(
+                        format!("{field}.{key}"),
+                        "only a TTTR detector (kind = \"tttr\") takes this key",
+                    ));
+                }
+                let port = self
+                    .selector
+                    .parse::<SerialSelector>()
+                    .map_err(|m| ConfigError::invalid(format!("{field}.selector"), m))?;
+                Ok(DetectorSource::HistogramFrame {
+                    port,
+                    baud: self.baud,
+                })
+            }
+            DetectorKind::Tttr => {
+                if self.baud.is_some() {
+                    return Err(ConfigError::invalid(
+                        format!("{field}.baud"),
+                        "a TTTR source is a file, a pipe or a TCP stream: it has no baud rate",
+                    ));
+                }
+                let source = prefixed.unwrap_or(self.selector.as_str()).to_owned();
+                if source.is_empty() {
+                    return Err(ConfigError::invalid(
+                        format!("{field}.selector"),
+                        "names no TTTR source: expected a PTU file, /dev/stdin or tcp://HOST:PORT",
+                    ));
+                }
+                if let Some(addr) = source.strip_prefix("tcp://") {
+                    if addr
+                        .rsplit_once(':')
+                        .is_none_or(|(host, port)| host.is_empty() || port.parse::<u16>().is_err())
+                    {
+                        return Err(ConfigError::invalid(
+                            format!("{field}.selector"),
+                            format!("`{source}`: expected tcp://HOST:PORT with a port number"),
+                        ));
+                    }
+                }
+                let defaults = TttrOptions::new(1);
+                let options = TttrOptions {
+                    marker_mask: self.marker_mask.unwrap_or(defaults.marker_mask),
+                    end_marker_mask: self.end_marker_mask.unwrap_or(defaults.end_marker_mask),
+                    channels: self.channel_mask.unwrap_or(defaults.channels),
+                    read_deadline: self
+                        .read_deadline_ms
+                        .map_or(defaults.read_deadline, Duration::from_millis),
+                    max_header_bytes: self.max_header_bytes.unwrap_or(defaults.max_header_bytes),
+                    buffered_patterns: self.buffered_patterns.unwrap_or(defaults.buffered_patterns),
+                };
+                options.validate().map_err(|e| match e {
+                    DetectorError::InvalidSetting { setting, message } => {
+                        // The driver names its settings; the file spells two of them otherwise.
+                        let key = match setting.as_str() {
+                            "read_deadline" => "read_deadline_ms",
+                            other => other,
+                        };
+                        ConfigError::invalid(format!("{field}.{key}"), message)
+                    }
+                    other => ConfigError::invalid(field.to_owned(), other.to_string()),
+                })?;
+                Ok(DetectorSource::Tttr { source, options })
+            }
+        }
+    }
 }
 
 /// Real-device selectors per role.
@@ -433,6 +607,35 @@ fn positive(field: &str, v: f64) -> Result<(), ConfigError> {
 }
 
 fn validate_selector(field: &str, sel: &DeviceSelector) -> Result<(), ConfigError> {
+    if field != "devices.detector" {
+        if sel.kind.is_some() {
+            return Err(ConfigError::invalid(
+                format!("{field}.kind"),
+                "only the detector has a kind (histogram-frame or tttr)",
+            ));
+        }
+        if let Some(key) = sel.tttr_keys_set().first() {
+            return Err(ConfigError::invalid(
+                format!("{field}.{key}"),
+                "only a TTTR detector takes this key",
+            ));
+        }
+    } else {
+        sel.detector_source(field)?;
+        if sel.baud == Some(0) {
+            return Err(ConfigError::invalid(
+                format!("{field}.baud"),
+                "must be positive",
+            ));
+        }
+        if sel.model.is_some() {
+            return Err(ConfigError::invalid(
+                format!("{field}.model"),
+                "only the pulser has a model (bnc575 or dg645)",
+            ));
+        }
+        return Ok(());
+    }
     // The drivers' own syntax, so a selector that validates here is one they can open.
     let parsed = sel
         .selector
