@@ -14,9 +14,9 @@ use r3dcgi_drivers::pulser_serial::protocol::Dialect;
 use r3dcgi_drivers::pulser_serial::{default_baud, SerialPulser};
 use r3dcgi_drivers::serial::SerialSelector;
 use r3dcgi_drivers::tttr::{TttrOptions, TttrSource};
-use r3dcgi_drivers::{DetectorError, DmdError, PulserError};
+use r3dcgi_drivers::{BucketDetector, DetectorError, DmdError, PulserError};
 
-use crate::daemon::config::DeviceSelector;
+use crate::daemon::config::{DetectorSource, DeviceSelector};
 
 /// Reply deadline of the pulser driver. The instruments answer within tens of milliseconds
 /// (a DG645 `*IDN?` at 9600 baud is the slowest, about 60 ms); the margin absorbs a loaded host.
@@ -39,6 +39,8 @@ pub const BNC575_MODEL: &str = "BNC 575";
 pub const DG645_MODEL: &str = "DG645";
 /// The histogram-frame detector's model name in statuses.
 pub const HISTOGRAM_FRAME_MODEL: &str = "histogram-frame detector";
+/// A TTTR (PicoQuant PTU) detector's model name in statuses.
+pub const TTTR_MODEL: &str = "TTTR stream (PTU)";
 
 /// Prefix of a detector selector that names a PicoQuant TTTR (PTU) source instead of a serial
 /// port: `tttr:FILE`, `tttr:/dev/stdin` (a pipe) or `tttr:tcp://HOST:PORT`.
@@ -129,6 +131,46 @@ pub async fn open_detector(
     HistogramFrameDetector::connect(port, baud, DETECTOR_REPLY_TIMEOUT).await
 }
 
+/// The configured detector's data source: `[devices.detector]` read and checked (see
+/// [`DeviceSelector::detector_source`]), with the histogram-frame detector's line speed
+/// resolved to its factory rate when none is configured.
+pub fn configured_detector(sel: &DeviceSelector) -> Result<DetectorSource, String> {
+    let source = sel
+        .detector_source("devices.detector")
+        .map_err(|e| e.to_string())?;
+    Ok(match source {
+        DetectorSource::HistogramFrame { port, baud } => DetectorSource::HistogramFrame {
+            port,
+            baud: Some(serial_baud(baud, histogram_frame::DEFAULT_BAUD)?),
+        },
+        tttr @ DetectorSource::Tttr { .. } => tttr,
+    })
+}
+
+/// The model name of a configured detector, for statuses.
+pub fn detector_model(source: &DetectorSource) -> &'static str {
+    match source {
+        DetectorSource::HistogramFrame { .. } => HISTOGRAM_FRAME_MODEL,
+        DetectorSource::Tttr { .. } => TTTR_MODEL,
+    }
+}
+
+/// Opens a configured detector: the histogram-frame driver on its port, or the TTTR source
+/// (file, pipe or TCP stream) with the configured stream options.
+pub async fn open_configured_detector(
+    source: &DetectorSource,
+) -> Result<Box<dyn BucketDetector>, DetectorError> {
+    match source {
+        DetectorSource::HistogramFrame { port, baud } => {
+            let baud = baud.unwrap_or(histogram_frame::DEFAULT_BAUD);
+            Ok(Box::new(open_detector(port, baud).await?))
+        }
+        DetectorSource::Tttr { source, options } => {
+            Ok(Box::new(TttrSource::open(source, options.clone()).await?))
+        }
+    }
+}
+
 /// The TTTR source named by a `tttr:...` detector selector, or `None` for a serial selector.
 /// An empty source is refused, so `tttr:` alone does not open the current directory.
 pub fn tttr_spec(selector: &str) -> Result<Option<&str>, String> {
@@ -181,6 +223,7 @@ mod tests {
             selector: "/dev/ttyUSB0".into(),
             baud,
             model: model.map(str::to_owned),
+            ..DeviceSelector::default()
         };
         let (_, d, b) = pulser_plan(&sel(None, None)).expect("default");
         assert_eq!((d, b), (Dialect::Bnc575 { echo: false }, 38_400));

@@ -38,8 +38,9 @@ use tokio::task::JoinHandle;
 
 use super::config::DevicesConfig;
 use crate::rig_open::{
-    detector_plan, dmd_options, dmd_serial, open_detector, open_dmd, open_pulser, pulser_model,
-    pulser_plan, BNC575_MODEL, DMD_MODEL, HISTOGRAM_FRAME_MODEL,
+    configured_detector, detector_model, dmd_options, dmd_serial, open_configured_detector,
+    open_dmd, open_pulser, pulser_model, pulser_plan, BNC575_MODEL, DMD_MODEL,
+    HISTOGRAM_FRAME_MODEL,
 };
 pub use crate::rig_open::{DETECTOR_REPLY_TIMEOUT, PULSER_REPLY_TIMEOUT};
 
@@ -687,24 +688,29 @@ impl HardwareDevices {
             &mut tasks,
         );
 
-        let (detector_label, detector_plan) = match &devices.detector {
-            Some(sel) => (
-                sel.selector.clone(),
-                match detector_plan(sel) {
-                    Ok((port, baud)) => Plan::Connect(move || {
-                        let port = port.clone();
+        let (detector_label, detector_model, detector_plan) = match &devices.detector {
+            Some(sel) => match configured_detector(sel) {
+                Ok(source) => (
+                    sel.selector.clone(),
+                    detector_model(&source),
+                    Plan::Connect(move || {
+                        let source = source.clone();
                         async move {
-                            open_detector(&port, baud)
+                            open_configured_detector(&source)
                                 .await
-                                .map(|d| Box::new(d) as Box<dyn BucketDetector>)
                                 .map_err(|e| e.to_string())
                         }
                     }),
-                    Err(e) => Plan::Unusable(format!("devices.detector: {e}")),
-                },
-            ),
+                ),
+                Err(e) => (
+                    sel.selector.clone(),
+                    HISTOGRAM_FRAME_MODEL,
+                    Plan::Unusable(format!("devices.detector: {e}")),
+                ),
+            },
             None => (
                 String::new(),
+                HISTOGRAM_FRAME_MODEL,
                 Plan::Unusable(not_configured(DeviceRole::Detector)),
             ),
         };
@@ -712,7 +718,7 @@ impl HardwareDevices {
             rt,
             DeviceRole::Detector,
             detector_label,
-            HISTOGRAM_FRAME_MODEL,
+            detector_model,
             detector_plan,
             &mut tasks,
         );
@@ -972,8 +978,7 @@ mod tests {
         let devices = DevicesConfig {
             pulser: Some(DeviceSelector {
                 selector: "/dev/nonexistent-r3dcgi".into(),
-                baud: None,
-                model: None,
+                ..DeviceSelector::default()
             }),
             ..DevicesConfig::default()
         };
