@@ -21,7 +21,7 @@ use r3dcgi_drivers::{
     BinSettings, DeviceRole, Dmd, DmdFrame, ErrorKind, Histogram, PulserSettings, Rig,
     SafetyReport, SequenceKey,
 };
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::future::Future;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::Arc;
@@ -145,15 +145,168 @@ pub enum RunStatus {
     Cancelled,
 }
 
+/// Where storing a run's data failed (the storage layer's classes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StorageFailure {
+    /// The catalogue database (`storage-sqlite`).
+    Sqlite,
+    /// Reading or writing a file (`storage-io`).
+    Io,
+    /// Stored data that does not read back (`storage-corrupt`).
+    Corrupt,
+    /// A value storage refused (`storage-invalid`).
+    Invalid,
+}
+
+/// The class of a run's failure: a device's own [`ErrorKind`], carried unchanged from the
+/// driver, or one of the few failures that are not a device's. Written as the kebab-case names
+/// run folders and the API have always used (`timeout`, `safety-stop`, `storage-io`, ...).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RunErrorKind {
+    /// A device failed; the kind its driver gave.
+    Device(ErrorKind),
+    /// Someone asked for a safety stop (`safety-stop`).
+    SafetyStop,
+    /// The interlock withdrew (or never gave) permission to emit (`interlock`).
+    Interlock,
+    /// No rig could be opened for the run (`unavailable`).
+    Unavailable,
+    /// The engine panicked, a bug (`panic`).
+    Panic,
+    /// Storing the measured data failed.
+    Storage(StorageFailure),
+    /// Writing the results failed on a file (`io`).
+    Io,
+    /// The run folder's content is inconsistent (`run-folder`).
+    RunFolder,
+    /// The results could not be computed from the run's input (`invalid-input`).
+    InvalidInput,
+}
+
+impl RunErrorKind {
+    /// Every kind that is not a device's, with [`ErrorKind::ALL`] making up the rest.
+    const ENGINE: [RunErrorKind; 11] = [
+        RunErrorKind::SafetyStop,
+        RunErrorKind::Interlock,
+        RunErrorKind::Unavailable,
+        RunErrorKind::Panic,
+        RunErrorKind::Storage(StorageFailure::Sqlite),
+        RunErrorKind::Storage(StorageFailure::Io),
+        RunErrorKind::Storage(StorageFailure::Corrupt),
+        RunErrorKind::Storage(StorageFailure::Invalid),
+        RunErrorKind::Io,
+        RunErrorKind::RunFolder,
+        RunErrorKind::InvalidInput,
+    ];
+
+    /// The name in run folders, the API and metrics labels.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunErrorKind::Device(k) => k.as_str(),
+            RunErrorKind::SafetyStop => "safety-stop",
+            RunErrorKind::Interlock => "interlock",
+            RunErrorKind::Unavailable => "unavailable",
+            RunErrorKind::Panic => "panic",
+            RunErrorKind::Storage(StorageFailure::Sqlite) => "storage-sqlite",
+            RunErrorKind::Storage(StorageFailure::Io) => "storage-io",
+            RunErrorKind::Storage(StorageFailure::Corrupt) => "storage-corrupt",
+            RunErrorKind::Storage(StorageFailure::Invalid) => "storage-invalid",
+            RunErrorKind::Io => "io",
+            RunErrorKind::RunFolder => "run-folder",
+            RunErrorKind::InvalidInput => "invalid-input",
+        }
+    }
+
+    /// The kind written as `name`, if it is one.
+    pub fn from_name(name: &str) -> Option<Self> {
+        ErrorKind::from_name(name)
+            .map(RunErrorKind::Device)
+            .or_else(|| Self::ENGINE.into_iter().find(|k| k.as_str() == name))
+    }
+
+    /// Whether this is a device's timeout (the one failure an idempotent step is retried on).
+    pub fn is_timeout(self) -> bool {
+        self == RunErrorKind::Device(ErrorKind::Timeout)
+    }
+}
+
+impl From<ErrorKind> for RunErrorKind {
+    fn from(k: ErrorKind) -> Self {
+        RunErrorKind::Device(k)
+    }
+}
+
+impl From<&crate::storage::StorageError> for RunErrorKind {
+    fn from(e: &crate::storage::StorageError) -> Self {
+        use crate::storage::StorageError as S;
+        RunErrorKind::Storage(match e {
+            S::Sqlite { .. } => StorageFailure::Sqlite,
+            S::Io { .. } => StorageFailure::Io,
+            S::Corrupt { .. } => StorageFailure::Corrupt,
+            // A run's chunks are not where keys and ids are looked up; should they ever fail
+            // that way, the request the storage refused is the closest class.
+            S::Invalid { .. } | S::DuplicateIdempotencyKey { .. } | S::NotFound { .. } => {
+                StorageFailure::Invalid
+            }
+        })
+    }
+}
+
+impl From<&crate::error::Error> for RunErrorKind {
+    fn from(e: &crate::error::Error) -> Self {
+        use crate::error::Error as E;
+        match e {
+            E::Io { .. } => RunErrorKind::Io,
+            E::RunFolder { .. } => RunErrorKind::RunFolder,
+            _ => RunErrorKind::InvalidInput,
+        }
+    }
+}
+
+impl std::fmt::Display for RunErrorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl Serialize for RunErrorKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.as_str())
+    }
+}
+
+impl<'de> Deserialize<'de> for RunErrorKind {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        RunErrorKind::from_name(&name)
+            .ok_or_else(|| serde::de::Error::custom(format!("unknown run error kind `{name}`")))
+    }
+}
+
+/// An idempotent step that timed out and was tried once more: the run's record of it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Retry {
+    /// `dmd`, `pulser` or `detector`.
+    pub device: String,
+    /// The operation, e.g. `disarm`.
+    pub operation: String,
+    /// Index of the pattern under way, if any.
+    pub pattern: Option<u64>,
+    /// The timeout of the first attempt.
+    pub message: String,
+    /// Whether the second attempt succeeded (if not, its failure is the run's error).
+    pub succeeded: bool,
+}
+
 /// The device and operation a run failed in.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunError {
     /// `dmd`, `pulser` or `detector` (or `engine`).
     pub device: String,
     /// The operation, e.g. `load_frame`.
     pub operation: String,
     /// The class of the failure.
-    pub kind: String,
+    pub kind: RunErrorKind,
     /// The device's message.
     pub message: String,
     /// Index of the pattern under way.
@@ -187,6 +340,8 @@ pub struct AcquisitionOutcome {
     pub histograms: Vec<Histogram>,
     /// The failure, if any.
     pub error: Option<RunError>,
+    /// Idempotent steps that timed out and were tried again.
+    pub retries: Vec<Retry>,
     /// The final make-safe.
     pub safety: SafetyReport,
 }
@@ -273,14 +428,14 @@ async fn step<T, E: std::fmt::Display>(
         Ok(Err(e)) => Err(RunError {
             device: device.as_str().into(),
             operation: operation.into(),
-            kind: kind_of(&e).as_str().into(),
+            kind: kind_of(&e).into(),
             message: e.to_string(),
             pattern,
         }),
         Err(_) => Err(RunError {
             device: device.as_str().into(),
             operation: operation.into(),
-            kind: ErrorKind::Timeout.as_str().into(),
+            kind: ErrorKind::Timeout.into(),
             message: format!(
                 "{device} did not complete {operation} within {:.3} s",
                 deadline.as_secs_f64()
@@ -318,13 +473,17 @@ pub async fn acquire_with(
 ) -> AcquisitionOutcome {
     let mut patterns = PatternSet::new(layout.len());
     let mut histograms = Vec::with_capacity(plan.patterns.min(1 << 20));
+    let mut retries = Vec::new();
     let result = run_patterns(
         rig,
         layout,
         plan,
         control,
-        &mut patterns,
-        &mut histograms,
+        Measured {
+            patterns: &mut patterns,
+            histograms: &mut histograms,
+            retries: &mut retries,
+        },
         sink,
         permit,
     )
@@ -340,7 +499,7 @@ pub async fn acquire_with(
                 Some(RunError {
                     device: "engine".into(),
                     operation: "safety-stop".into(),
-                    kind: "safety-stop".into(),
+                    kind: RunErrorKind::SafetyStop,
                     message: "stopped by a safety stop request: laser disarmed, DMD parked".into(),
                     pattern: Some(histograms.len() as u64),
                 }),
@@ -350,7 +509,7 @@ pub async fn acquire_with(
                 Some(RunError {
                     device: "interlock".into(),
                     operation: "permit".into(),
-                    kind: "interlock".into(),
+                    kind: RunErrorKind::Interlock,
                     message: "the interlock withdrew permission to emit".into(),
                     pattern: Some(histograms.len() as u64),
                 }),
@@ -363,6 +522,7 @@ pub async fn acquire_with(
         patterns,
         histograms,
         error,
+        retries,
         safety,
     }
 }
@@ -371,23 +531,63 @@ fn interlock_error(message: String, pattern: Option<u64>) -> RunError {
     RunError {
         device: "interlock".into(),
         operation: "permit".into(),
-        kind: "interlock".into(),
+        kind: RunErrorKind::Interlock,
         message,
         pattern,
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Runs `$step` (a [`step`] call on an idempotent operation: park, disarm, configure) and, if
+/// the device timed out, once more, recording the retry in `$retries` with a warning. Only a
+/// timeout is retried: it may be a lost reply on a busy link, while any other failure says
+/// something about the device that a second attempt would not change. The step expression is
+/// evaluated afresh for the second attempt.
+macro_rules! idempotent {
+    ($retries:expr, $step:expr) => {{
+        match $step.await {
+            Err(StepError::Device(first)) if first.kind.is_timeout() => {
+                tracing::warn!(
+                    device = %first.device,
+                    operation = %first.operation,
+                    "{}; retrying once, the operation being idempotent",
+                    first.message
+                );
+                let again = $step.await;
+                $retries.push(Retry {
+                    device: first.device,
+                    operation: first.operation,
+                    pattern: first.pattern,
+                    message: first.message,
+                    succeeded: again.is_ok(),
+                });
+                again
+            }
+            other => other,
+        }
+    }};
+}
+
+/// What a run collects as it goes, kept by the caller whatever ends the run.
+struct Measured<'a> {
+    patterns: &'a mut PatternSet,
+    histograms: &'a mut Vec<Histogram>,
+    retries: &'a mut Vec<Retry>,
+}
+
 async fn run_patterns(
     rig: &mut Rig,
     layout: &Layout,
     plan: &AcquisitionPlan,
     control: &RunControl,
-    patterns: &mut PatternSet,
-    histograms: &mut Vec<Histogram>,
+    measured: Measured<'_>,
     sink: &mut dyn PatternSink,
     permit: &(dyn Fn() -> Result<(), String> + Sync),
 ) -> Result<(), StepError> {
+    let Measured {
+        patterns,
+        histograms,
+        retries,
+    } = measured;
     let d = Deadlines::for_plan(plan);
     let Rig {
         dmd,
@@ -398,36 +598,42 @@ async fn run_patterns(
     let de = |e: &r3dcgi_drivers::DetectorError| e.kind();
     let me = |e: &r3dcgi_drivers::DmdError| e.kind();
     // Start from a known safe state: no emission before the run is set up.
-    step(
-        control,
-        DeviceRole::Pulser,
-        "disarm",
-        d.setup,
-        None,
-        pe,
-        pulser.disarm(),
-    )
-    .await?;
-    step(
-        control,
-        DeviceRole::Detector,
-        "configure",
-        d.setup,
-        None,
-        de,
-        detector.configure(&plan.bins),
-    )
-    .await?;
-    step(
-        control,
-        DeviceRole::Pulser,
-        "configure",
-        d.setup,
-        None,
-        pe,
-        pulser.configure(&plan.pulser),
-    )
-    .await?;
+    idempotent!(
+        retries,
+        step(
+            control,
+            DeviceRole::Pulser,
+            "disarm",
+            d.setup,
+            None,
+            pe,
+            pulser.disarm(),
+        )
+    )?;
+    idempotent!(
+        retries,
+        step(
+            control,
+            DeviceRole::Detector,
+            "configure",
+            d.setup,
+            None,
+            de,
+            detector.configure(&plan.bins),
+        )
+    )?;
+    idempotent!(
+        retries,
+        step(
+            control,
+            DeviceRole::Pulser,
+            "configure",
+            d.setup,
+            None,
+            pe,
+            pulser.configure(&plan.pulser),
+        )
+    )?;
     if plan.patterns == 0 {
         return Ok(());
     }
@@ -441,16 +647,18 @@ async fn run_patterns(
     let sequenced = holds_sequence(dmd.as_ref(), &pattern_sequence_key(plan, layout.len()));
     let on_trigger = dmd.switches_on_trigger();
     if sequenced {
-        step(
-            control,
-            DeviceRole::Dmd,
-            "park",
-            d.setup,
-            None,
-            me,
-            dmd.park(),
-        )
-        .await?;
+        idempotent!(
+            retries,
+            step(
+                control,
+                DeviceRole::Dmd,
+                "park",
+                d.setup,
+                None,
+                me,
+                dmd.park(),
+            )
+        )?;
     } else {
         render_frame(layout, &bits, &mut frame);
         step(
@@ -595,7 +803,7 @@ async fn run_patterns(
             return Err(RunError {
                 device: "detector".into(),
                 operation: "end_pattern".into(),
-                kind: ErrorKind::Protocol.as_str().into(),
+                kind: ErrorKind::Protocol.into(),
                 message: format!(
                     "histogram of pattern {m} has {} bins, expected {}",
                     h.counts.len(),
@@ -735,5 +943,169 @@ mod tests {
         }
         assert!(results[0].iter().any(|h| h.counts.iter().any(|&c| c > 0)));
         assert_eq!(results[0], results[1]);
+    }
+
+    /// Runs `family`'s plan on the simulated (or emulated) rig of `backend` with `faults`.
+    async fn run_with_faults(
+        backend: Backend,
+        faults: &[&str],
+    ) -> (AcquisitionOutcome, run::PreparedRun) {
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let mut req = request(PatternFamily::Bernoulli);
+        req.backend = backend;
+        req.sampling_ratio = 0.05;
+        req.faults = faults
+            .iter()
+            .map(|f| f.parse().expect("injection"))
+            .collect();
+        let prepared = run::prepare(&req, scene).expect("prepare");
+        let (mut rig, _emulators) = run::open_sim_rig(&prepared, backend, &req.faults)
+            .await
+            .expect("rig");
+        let stop = Arc::new(AtomicBool::new(false));
+        let outcome = acquire(&mut rig, &prepared.layout, &prepared.plan, stop, |_, _| {}).await;
+        (outcome, prepared)
+    }
+
+    #[test]
+    fn run_error_kinds_are_written_as_before_and_read_back() {
+        let mut names = Vec::new();
+        for k in ErrorKind::ALL
+            .into_iter()
+            .map(RunErrorKind::Device)
+            .chain(RunErrorKind::ENGINE)
+        {
+            let json = serde_json::to_value(k).expect("serialises");
+            assert_eq!(json, serde_json::Value::from(k.as_str()));
+            let back: RunErrorKind = serde_json::from_value(json).expect("reads back");
+            assert_eq!(back, k);
+            names.push(k.as_str());
+        }
+        // The strings run folders written before the kinds were typed hold.
+        for old in [
+            "timeout",
+            "disconnected",
+            "protocol",
+            "device",
+            "safety-stop",
+            "interlock",
+            "unavailable",
+            "panic",
+            "storage-io",
+        ] {
+            assert!(names.contains(&old), "{old}");
+        }
+        let unique: std::collections::HashSet<_> = names.iter().collect();
+        assert_eq!(unique.len(), names.len(), "one name per kind");
+        assert!(serde_json::from_str::<RunErrorKind>("\"oops\"").is_err());
+        let e = RunError {
+            device: "pulser".into(),
+            operation: "fire".into(),
+            kind: ErrorKind::Timeout.into(),
+            message: "m".into(),
+            pattern: Some(3),
+        };
+        let json = serde_json::to_value(&e).expect("serialises");
+        assert_eq!(json["kind"], "timeout");
+        assert_eq!(serde_json::from_value::<RunError>(json).expect("reads"), e);
+    }
+
+    /// A single timeout of an idempotent step (the initial disarm, the detector's or the
+    /// pulser's configure, the park that rewinds a stored sequence) is retried once: the run
+    /// succeeds, measures what a clean run measures, and records the retry.
+    #[tokio::test]
+    async fn a_timed_out_idempotent_step_is_retried_once_and_recorded() {
+        let (clean, _) = run_with_faults(Backend::Sim, &[]).await;
+        assert_eq!(clean.status, RunStatus::Succeeded, "{:?}", clean.error);
+        assert!(clean.retries.is_empty());
+        for (fault, device, operation) in [
+            ("disarm-timeout@0", "pulser", "disarm"),
+            ("configure-timeout@0", "detector", "configure"),
+            ("park-timeout@0", "dmd", "park"),
+        ] {
+            let (r, _) = run_with_faults(Backend::Sim, &[fault]).await;
+            assert_eq!(r.status, RunStatus::Succeeded, "{fault}: {:?}", r.error);
+            assert_eq!(r.retries.len(), 1, "{fault}: {:?}", r.retries);
+            let retry = &r.retries[0];
+            assert_eq!(
+                (retry.device.as_str(), retry.operation.as_str()),
+                (device, operation),
+                "{fault}"
+            );
+            assert!(
+                retry.succeeded && retry.message.contains(operation),
+                "{retry:?}"
+            );
+            assert_eq!(r.histograms, clean.histograms, "{fault}");
+            assert!(r.safety.laser_disarmed && r.safety.dmd_parked);
+        }
+    }
+
+    /// A timeout that repeats on the retry fails the run with the typed timeout kind, before
+    /// anything is emitted, and the retry is recorded as failed.
+    #[tokio::test]
+    async fn a_timeout_on_the_retry_too_fails_the_run() {
+        let (r, _) = run_with_faults(Backend::Sim, &["disarm-timeout@0", "disarm-timeout@0"]).await;
+        assert_eq!(r.status, RunStatus::Failed);
+        let e = r.error.expect("error");
+        assert_eq!(e.kind, RunErrorKind::Device(ErrorKind::Timeout));
+        assert_eq!(
+            (e.device.as_str(), e.operation.as_str()),
+            ("pulser", "disarm")
+        );
+        assert_eq!(r.retries.len(), 1);
+        assert!(!r.retries[0].succeeded);
+        assert!(r.histograms.is_empty());
+    }
+
+    /// The final make-safe retries a timed-out disarm too, and says so in its report.
+    #[tokio::test]
+    async fn the_make_safe_retries_a_timed_out_disarm() {
+        let (probe, prepared) = run_with_faults(Backend::Sim, &[]).await;
+        let bursts = probe.histograms.len();
+        assert_eq!(bursts, prepared.plan.patterns);
+        // The engine's own disarm is at burst 0; the make-safe's comes after the last burst.
+        let fault = format!("disarm-timeout@{bursts}");
+        let (r, _) = run_with_faults(Backend::Sim, &[fault.as_str()]).await;
+        assert_eq!(r.status, RunStatus::Succeeded, "{:?}", r.error);
+        assert!(r.safety.laser_disarmed, "{:?}", r.safety);
+        assert_eq!(r.safety.errors.len(), 1, "{:?}", r.safety);
+        assert!(
+            r.safety.errors[0].contains("pulser disarm"),
+            "{:?}",
+            r.safety
+        );
+    }
+
+    /// Showing, firing and reading are not idempotent (a second fire is a second burst, a
+    /// second read another pattern): a timeout there fails the run at once with the driver's
+    /// typed kind, and nothing is retried.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_timeout_on_fire_or_read_fails_the_run_without_a_retry() {
+        for (fault, device, operation, at) in [
+            ("serial-timeout@3", "pulser", "fire", 3),
+            ("frame-timeout@2", "detector", "end_pattern", 2),
+        ] {
+            let (r, _) = run_with_faults(Backend::Emulated, &[fault]).await;
+            assert_eq!(r.status, RunStatus::Failed, "{fault}");
+            let e = r.error.expect("error");
+            assert_eq!(
+                e.kind,
+                RunErrorKind::Device(ErrorKind::Timeout),
+                "{fault}: {e:?}"
+            );
+            assert_eq!(
+                (e.device.as_str(), e.operation.as_str(), e.pattern),
+                (device, operation, Some(at)),
+                "{fault}"
+            );
+            assert!(r.retries.is_empty(), "{fault}: {:?}", r.retries);
+            assert_eq!(r.histograms.len(), at as usize, "{fault}");
+            assert!(
+                r.safety.laser_disarmed && r.safety.dmd_parked,
+                "{:?}",
+                r.safety
+            );
+        }
     }
 }

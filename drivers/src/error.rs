@@ -26,6 +26,24 @@ pub enum ErrorKind {
 }
 
 impl ErrorKind {
+    /// Every kind, for parsing names back and for listing them.
+    pub const ALL: [ErrorKind; 8] = [
+        ErrorKind::Disconnected,
+        ErrorKind::Timeout,
+        ErrorKind::InvalidSetting,
+        ErrorKind::Device,
+        ErrorKind::Protocol,
+        ErrorKind::State,
+        ErrorKind::Saturated,
+        ErrorKind::Unsupported,
+    ];
+
+    /// The kind named `name` (its [`as_str`](ErrorKind::as_str) form), e.g. as read back from
+    /// a stored run.
+    pub fn from_name(name: &str) -> Option<ErrorKind> {
+        Self::ALL.into_iter().find(|k| k.as_str() == name)
+    }
+
     /// The kebab-case name used in logs, summaries and API problem types.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -44,5 +62,20 @@ impl ErrorKind {
 impl std::fmt::Display for ErrorKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.as_str())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_read_back_and_match_the_serde_form() {
+        for k in ErrorKind::ALL {
+            assert_eq!(ErrorKind::from_name(k.as_str()), Some(k));
+            let json = serde_json::to_value(k).expect("serialises");
+            assert_eq!(json, serde_json::Value::from(k.as_str()));
+        }
+        assert_eq!(ErrorKind::from_name("Timeout"), None);
     }
 }

@@ -3,6 +3,7 @@
 use crate::describe::DeviceInfo;
 use crate::detector::BucketDetector;
 use crate::dmd::Dmd;
+use crate::error::ErrorKind;
 use crate::pulser::Pulser;
 use serde::Serialize;
 use std::time::{Duration, SystemTime};
@@ -45,33 +46,43 @@ impl Rig {
     }
 
     /// Disarms the pulser, then parks the DMD. Idempotent, and never stops half-way: each step
-    /// has its own deadline and a failing step does not skip the next.
+    /// has its own deadline and a failing step does not skip the next. A step that timed out is
+    /// tried once more (both are idempotent, and a lost reply is the likeliest cause); the
+    /// timeout stays in [`SafetyReport::errors`] even when the second attempt succeeds.
     pub async fn make_safe(&mut self) -> SafetyReport {
         let mut errors = Vec::new();
-        let laser_disarmed =
-            match tokio::time::timeout(Self::MAKE_SAFE_STEP_TIMEOUT, self.pulser.disarm()).await {
-                Ok(Ok(())) => true,
-                Ok(Err(e)) => {
-                    errors.push(format!("pulser disarm: {e}"));
-                    false
+        /// One safety step, retried once on a timeout; whether it succeeded.
+        macro_rules! safe_step {
+            ($what:literal, $call:expr) => {{
+                let mut done = false;
+                for attempt in 1..=2 {
+                    let timed_out =
+                        match tokio::time::timeout(Self::MAKE_SAFE_STEP_TIMEOUT, $call).await {
+                            Ok(Ok(())) => {
+                                done = true;
+                                break;
+                            }
+                            Ok(Err(e)) => {
+                                errors.push(format!(concat!($what, ": {}"), e));
+                                e.kind() == ErrorKind::Timeout
+                            }
+                            Err(_) => {
+                                errors.push(concat!($what, ": timed out").to_owned());
+                                true
+                            }
+                        };
+                    if !timed_out {
+                        break;
+                    }
+                    if attempt == 1 {
+                        tracing::warn!(concat!($what, " timed out; retrying once"));
+                    }
                 }
-                Err(_) => {
-                    errors.push("pulser disarm: timed out".to_owned());
-                    false
-                }
-            };
-        let dmd_parked =
-            match tokio::time::timeout(Self::MAKE_SAFE_STEP_TIMEOUT, self.dmd.park()).await {
-                Ok(Ok(())) => true,
-                Ok(Err(e)) => {
-                    errors.push(format!("dmd park: {e}"));
-                    false
-                }
-                Err(_) => {
-                    errors.push("dmd park: timed out".to_owned());
-                    false
-                }
-            };
+                done
+            }};
+        }
+        let laser_disarmed = safe_step!("pulser disarm", self.pulser.disarm());
+        let dmd_parked = safe_step!("dmd park", self.dmd.park());
         let at_unix_s = SystemTime::now()
             .duration_since(SystemTime::UNIX_EPOCH)
             .map(|d| d.as_secs_f64())

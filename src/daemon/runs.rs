@@ -13,7 +13,8 @@ use super::events::RunEvents;
 use super::hardware::HardwareDevices;
 use super::metrics::Metrics;
 use crate::acquire::{
-    acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunStatus, StopReason,
+    acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunErrorKind, RunStatus,
+    StopReason,
 };
 use crate::imaging::patterns::PatternSet;
 use crate::imaging::recon::HistogramSet;
@@ -537,7 +538,7 @@ impl RunManager {
                 let error = RunError {
                     device: "rig".into(),
                     operation: "open".into(),
-                    kind: "unavailable".into(),
+                    kind: RunErrorKind::Unavailable,
                     message,
                     pattern: None,
                 };
@@ -633,7 +634,7 @@ impl RunManager {
             }
         }
         if let Some(e) = &outcome.error {
-            self.inner.metrics.device_error(&e.device, &e.kind);
+            self.inner.metrics.device_error(&e.device, e.kind.as_str());
         }
         let safety = outcome.safety.clone();
         let _ = safe.send(Some(safety.clone()));
@@ -662,7 +663,7 @@ impl RunManager {
                 Some(outcome.error.clone().unwrap_or(RunError {
                     device: "storage".into(),
                     operation: "write_results".into(),
-                    kind: e.kind().into(),
+                    kind: RunErrorKind::from(&e),
                     message: e.to_string(),
                     pattern: None,
                 })),
@@ -673,7 +674,7 @@ impl RunManager {
                 Some(RunError {
                     device: "engine".into(),
                     operation: "write_results".into(),
-                    kind: "panic".into(),
+                    kind: RunErrorKind::Panic,
                     message: "writing the results panicked (a bug); the stored histograms are kept"
                         .into(),
                     pattern: None,
@@ -717,10 +718,11 @@ impl RunManager {
             error: Some(RunError {
                 device: "engine".into(),
                 operation: "acquire".into(),
-                kind: "panic".into(),
+                kind: RunErrorKind::Panic,
                 message,
                 pattern: None,
             }),
+            retries: Vec::new(),
             safety,
         }
     }
@@ -943,7 +945,7 @@ impl DaemonSink {
         let durable = self.writer.flush().map_err(|e| RunError {
             device: "storage".into(),
             operation: "write_chunk".into(),
-            kind: e.kind().into(),
+            kind: RunErrorKind::from(&e),
             message: e.to_string(),
             pattern: Some(before),
         })?;
@@ -986,7 +988,7 @@ impl PatternSink for DaemonSink {
             .map_err(|e| RunError {
                 device: "storage".into(),
                 operation: "append".into(),
-                kind: e.kind().into(),
+                kind: RunErrorKind::from(&e),
                 message: e.to_string(),
                 pattern: Some(h.pattern),
             })?;

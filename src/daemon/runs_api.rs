@@ -234,7 +234,7 @@ fn parse_request(
         }
     }
     let misplaced = faults.iter().find(|f: &&Injection| {
-        if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
+        if f.fault.acts_on_simulated_devices() {
             config.backend != BackendChoice::Sim
         } else {
             config.backend != BackendChoice::Emulated
@@ -245,7 +245,7 @@ fn parse_request(
             "inject",
             format!(
                 "{f} needs the {} backend; this daemon runs the {} backend",
-                if f.fault == r3dcgi_sim::faults::Fault::EnginePanic {
+                if f.fault.acts_on_simulated_devices() {
                     "sim"
                 } else {
                     "emulated"

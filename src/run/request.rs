@@ -147,23 +147,28 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         && req
             .faults
             .iter()
-            .any(|f| f.fault != r3dcgi_sim::faults::Fault::EnginePanic)
+            .any(|f| !f.fault.acts_on_simulated_devices())
     {
         return Err(Error::invalid(
             "inject",
-            "faults other than engine-panic are injected into the emulators: use --backend emulated",
+            "faults other than engine-panic, disarm-timeout, park-timeout and configure-timeout \
+             are injected into the emulators: use --backend emulated",
         ));
     }
-    if req.backend == Backend::Emulated
-        && req
+    if req.backend == Backend::Emulated {
+        if let Some(f) = req
             .faults
             .iter()
-            .any(|f| f.fault == r3dcgi_sim::faults::Fault::EnginePanic)
-    {
-        return Err(Error::invalid(
-            "inject",
-            "engine-panic acts on the simulated devices: use --backend sim",
-        ));
+            .find(|f| f.fault.acts_on_simulated_devices())
+        {
+            return Err(Error::invalid(
+                "inject",
+                format!(
+                    "{} acts on the simulated devices: use --backend sim",
+                    f.fault.name()
+                ),
+            ));
+        }
     }
     let pulser = PulserSettings {
         pulses_per_trigger: req.pulses_per_pattern,

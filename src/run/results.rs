@@ -8,7 +8,7 @@ use super::folder::{
 use super::request::PreparedRun;
 use super::spec::{RunSpec, SliceSummary, Summary, Timings};
 use super::MAX_SLICES;
-use crate::acquire::{AcquisitionOutcome, RunError, RunStatus};
+use crate::acquire::{AcquisitionOutcome, Retry, RunError, RunStatus};
 use crate::error::{Error, Result};
 use crate::imaging::layout::Layout;
 use crate::imaging::metrics::{image_metrics, redundancy};
@@ -159,6 +159,7 @@ pub fn write_results(
             total_s: started.elapsed().as_secs_f64(),
         },
         error: outcome.error.clone(),
+        retries: outcome.retries.clone(),
         safety: Some(outcome.safety.clone()),
     };
     write_json(&dir.join("summary.json"), &summary)?;
@@ -230,8 +231,7 @@ pub fn reconstruct_folder_with(
     };
     let error = old
         .get("error")
-        .and_then(|e| serde_json::from_value::<RunErrorRecord>(e.clone()).ok())
-        .map(Into::into);
+        .and_then(|e| serde_json::from_value::<RunError>(e.clone()).ok());
     let summary = Summary {
         status,
         backend: spec.backend.clone(),
@@ -258,6 +258,10 @@ pub fn reconstruct_folder_with(
             total_s: t_start.elapsed().as_secs_f64(),
         },
         error,
+        retries: old
+            .get("retries")
+            .and_then(|r| serde_json::from_value::<Vec<Retry>>(r.clone()).ok())
+            .unwrap_or_default(),
         safety: old
             .get("safety")
             .and_then(|s| serde_json::from_value::<SafetyRecord>(s.clone()).ok())
@@ -265,27 +269,6 @@ pub fn reconstruct_folder_with(
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)
-}
-
-#[derive(Deserialize)]
-struct RunErrorRecord {
-    device: String,
-    operation: String,
-    kind: String,
-    message: String,
-    pattern: Option<u64>,
-}
-
-impl From<RunErrorRecord> for RunError {
-    fn from(r: RunErrorRecord) -> Self {
-        RunError {
-            device: r.device,
-            operation: r.operation,
-            kind: r.kind,
-            message: r.message,
-            pattern: r.pattern,
-        }
-    }
 }
 
 #[derive(Deserialize)]

@@ -3,7 +3,7 @@
 
 use super::results::CglsStop;
 use super::{DEFAULT_IMAGE_SIZE, DEFAULT_PERIOD_S};
-use crate::acquire::{RunError, RunStatus};
+use crate::acquire::{Retry, RunError, RunStatus};
 use crate::imaging::layout::{LayoutSpec, LayoutSummary};
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
@@ -190,6 +190,10 @@ pub struct Summary {
     pub timings: Timings,
     /// The failure, if the run failed.
     pub error: Option<RunError>,
+    /// Idempotent device steps that timed out and were tried once more (left out when none
+    /// was).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub retries: Vec<Retry>,
     /// The make-safe at the end of the acquisition.
     pub safety: Option<SafetyReport>,
 }
