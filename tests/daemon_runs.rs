@@ -900,3 +900,29 @@ async fn a_panicking_engine_leaves_the_rig_safe_and_every_measured_histogram_sto
     assert_eq!(d.wait_end(&next).await["state"], "succeeded");
     d.stop().await;
 }
+
+/// A timed-out idempotent step (here the simulated pulser's first disarm) is retried once: the
+/// run succeeds and its summary says what was retried.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_retried_timeout_is_in_the_summary_of_a_run_that_succeeds() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = Daemon::start(config(&dir.path().join("data"))).await;
+    let layout = json!({"kind": "cartesian", "cols": 16, "rows": 16});
+    let id = d
+        .post_run(&json!({"layout": layout, "sampling_ratio": 0.2, "inject": ["disarm-timeout@0"]}))
+        .await;
+    let run = d.wait_end(&id).await;
+    assert_eq!(run["state"], "succeeded", "{run}");
+    let retries = run["summary"]["retries"].as_array().expect("retries");
+    assert_eq!(retries.len(), 1, "{retries:?}");
+    assert_eq!(retries[0]["device"], "pulser");
+    assert_eq!(retries[0]["operation"], "disarm");
+    assert_eq!(retries[0]["succeeded"], true);
+    // A clean run has no `retries` key at all.
+    let clean = d
+        .post_run(&json!({"layout": layout, "sampling_ratio": 0.2}))
+        .await;
+    let clean = d.wait_end(&clean).await;
+    assert!(clean["summary"].get("retries").is_none(), "{clean}");
+    d.stop().await;
+}

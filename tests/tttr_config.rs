@@ -270,14 +270,13 @@ fn the_documented_tttr_example_is_valid() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/r3dcgi.toml");
     let text = std::fs::read_to_string(path).expect("deploy/r3dcgi.toml");
     let start = text
-        .find("# [devices.detector]\n# kind = \"tttr\"")
+        .find("#   [devices.detector]\n#   kind = \"tttr\"")
         .expect("the TTTR example");
     let section: String = text[start..]
         .lines()
-        .take_while(|l| l.starts_with('#'))
-        .map(|l| l.trim_start_matches('#'))
-        // Continuation comments of a key are indented past the column of its value.
-        .filter(|l| !l.trim_start().starts_with('#') && !l.starts_with("  "))
+        .map_while(|l| l.strip_prefix("#   "))
+        // A key's continuation comment is a comment on its own line.
+        .filter(|l| !l.trim_start().starts_with('#'))
         .map(|l| format!("{}\n", l.trim()))
         .collect();
     assert!(section.contains("read_deadline_ms"), "{section}");
