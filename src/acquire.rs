@@ -851,6 +851,7 @@ mod tests {
                 offset_ns: 0.0,
                 pulse_energy_j: None,
                 inject: Vec::new(),
+                true_instrument: None,
             },
             scene: "pentagram".into(),
             timing: SimTiming::Fast,

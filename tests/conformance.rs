@@ -68,6 +68,7 @@ fn world(faults: &[&str]) -> SimWorld {
     }
     let model = ForwardModel::new(
         &scene,
+        &Default::default(),
         Projection::fit_field(25.0),
         &[centre, corner],
         bins(),

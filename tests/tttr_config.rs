@@ -189,7 +189,14 @@ async fn the_hardware_backend_measures_through_a_configured_tttr_file() {
     let scene = Scene::load("pentagram").expect("scene");
     let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
     let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let model = ForwardModel::new(&scene, layout.projection(), &hints, bins()).expect("model");
+    let model = ForwardModel::new(
+        &scene,
+        &Default::default(),
+        layout.projection(),
+        &hints,
+        bins(),
+    )
+    .expect("model");
     let world = SimWorld::new(model, 3, SimTiming::Fast);
     let board = EmulatedD4100::new(EmulatorOptions {
         world: Some(world.clone()),

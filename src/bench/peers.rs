@@ -221,8 +221,12 @@ pub async fn peers(options: &PeersOptions, mut progress: impl FnMut(&str)) -> Re
             progress(&format!("{name}: {} with r3dcgi", method.as_str()));
             let target = options.out.join(name).join(method.as_str());
             reconstruct_folder_with(dir, Some(recon_method), stop, Some(&target))?;
-            let settings =
-                recon_settings(&folder.layout, &folder.scene, &folder.spec, recon_method);
+            let settings = recon_settings(
+                &folder.layout,
+                folder.response(),
+                &folder.spec,
+                recon_method,
+            );
             let mut times = Vec::with_capacity(options.repeats);
             let mut slices = 0;
             for _ in 0..options.repeats {
@@ -273,6 +277,7 @@ fn simulate_request(options: &PeersOptions, case: &PeerCase, out: &Path) -> Simu
             offset_ns: 0.0,
             pulse_energy_j: None,
             inject: Vec::new(),
+            true_instrument: None,
         },
         scene: options.scene.clone(),
         timing: SimTiming::Fast,

@@ -9,7 +9,9 @@ use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
+use crate::imaging::response::{InstrumentResponse, NominalResponse};
 use r3dcgi_drivers::{BinSettings, PulserSettings};
+use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::{Deserialize, Serialize};
@@ -70,6 +72,13 @@ pub struct RunRequest {
     /// `FAULT@PATTERN`.
     #[serde(default)]
     pub inject: Vec<String>,
+    /// The instrument that generates the data on the simulated backends, when it differs from
+    /// the nominal one the reconstruction assumes (instrument-file JSON: `laser`, `receiver`,
+    /// `detector`, `time_offset_ns`); default: the nominal one. Refused on hardware, whose
+    /// true instrument is the rig itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    pub true_instrument: Option<Instrument>,
 }
 
 fn default_sampling_ratio() -> f64 {
@@ -184,6 +193,7 @@ impl RunRequest {
             offset_ns: 0.0,
             image_size: default_image_size(),
             inject: Vec::new(),
+            true_instrument: None,
         }
     }
 
@@ -390,11 +400,11 @@ impl RunRequest {
 /// configured one, so a request that declares nothing is still checked against what the rig's
 /// laser is said to deliver.
 pub fn checked_pulse_energy(
-    instrument_pulse_energy_j: f64,
+    instrument: &Instrument,
     requested: Option<f64>,
     limits: &RunLimits,
 ) -> std::result::Result<f64, InvalidField> {
-    let e = requested.unwrap_or(instrument_pulse_energy_j);
+    let e = requested.unwrap_or(instrument.laser.pulse_energy_j);
     let field = if requested.is_some() {
         "pulse_energy_j"
     } else {
@@ -468,13 +478,33 @@ pub fn noise_seed(seed: u64) -> u64 {
 pub struct RunSetup {
     /// Which devices measure it.
     pub backend: Backend,
-    /// The simulated backends: the scene the devices see (its instrument sections describe the
-    /// instrument). Hardware: no targets, only the instrument the reconstruction assumes.
+    /// The simulated backends: the scene the devices see. Hardware: [`no_scene`].
     pub scene: Scene,
+    /// The nominal instrument, if the rig has one configured (the daemon's `[instrument]`);
+    /// `None`: the scene's instrument sections, else the default instrument.
+    pub instrument: Option<Instrument>,
     /// Timing of the simulated devices (recorded, unused on hardware).
     pub timing: SimTiming,
     /// The limits the request is checked against.
     pub limits: RunLimits,
+}
+
+impl RunSetup {
+    /// The instrument the run's reconstruction assumes (before the request's pulse energy).
+    pub fn nominal_instrument(&self) -> Instrument {
+        self.instrument
+            .unwrap_or_else(|| self.scene.instrument_or_default())
+    }
+}
+
+/// The scene of a hardware run: no targets (nothing in front of a real rig is known, so there
+/// is no truth to compare with) and no instrument sections.
+pub fn no_scene() -> Scene {
+    Scene {
+        name: String::new(),
+        targets: Vec::new(),
+        instrument: None,
+    }
 }
 
 /// A run made ready to acquire: validated, resolved, with the spec it will be recorded under.
@@ -486,12 +516,24 @@ pub struct PreparedRun {
     pub backend: Backend,
     /// The built layout.
     pub layout: Layout,
-    /// The scene (simulated backends) or the instrument description (hardware).
+    /// The scene: its targets (simulated backends; none on hardware).
     pub scene: Scene,
     /// Faults injected into the simulated or emulated devices.
     pub faults: Vec<Injection>,
+    /// The nominal instrument's response: what the reconstruction assumes.
+    pub nominal: NominalResponse,
+    /// The true instrument of a simulated rig (what the forward model is built with); `None` on
+    /// hardware.
+    pub true_instrument: Option<Instrument>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
+}
+
+impl PreparedRun {
+    /// What this run's reconstruction knows about the instrument.
+    pub fn response(&self) -> &dyn InstrumentResponse {
+        &self.nominal
+    }
 }
 
 /// Validates `req` against `scene` and resolves everything a simulated run needs.
@@ -506,6 +548,7 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
     let setup = RunSetup {
         backend: req.backend,
         scene,
+        instrument: None,
         timing: req.timing,
         limits: RunLimits::default(),
     };
@@ -528,15 +571,33 @@ pub fn prepare_run(
         errors.push(e);
         0
     });
-    let mut scene = setup.scene;
-    match checked_pulse_energy(
-        scene.laser.pulse_energy_j,
-        req.pulse_energy_j,
-        &setup.limits,
-    ) {
-        Ok(e) => scene.laser.pulse_energy_j = e,
+    // The nominal instrument: the setup's (the daemon's `[instrument]`), else the scene file's
+    // sections, else the default. The simulated rig's true instrument is the nominal one; a
+    // hardware rig's true instrument is whatever it is, and not known here.
+    let mut nominal = setup.nominal_instrument();
+    match checked_pulse_energy(&nominal, req.pulse_energy_j, &setup.limits) {
+        Ok(e) => nominal.laser.pulse_energy_j = e,
         Err(e) => errors.push(e),
     }
+    let hardware = setup.backend == Backend::Hardware;
+    if hardware && req.true_instrument.is_some() {
+        errors.push(InvalidField::new(
+            "true_instrument",
+            "a hardware run's true instrument is the rig itself; true_instrument is for the sim \
+             and emulated backends",
+        ));
+    }
+    let true_instrument = if hardware {
+        None
+    } else {
+        let mut truth = req.true_instrument.unwrap_or(nominal);
+        // The request's pulse energy is what the laser emits, on the true instrument too.
+        if let Some(e) = req.pulse_energy_j {
+            truth.laser.pulse_energy_j = e;
+        }
+        Some(truth)
+    };
+    let scene = setup.scene;
     if !errors.is_empty() {
         return Err(errors);
     }
@@ -546,7 +607,6 @@ pub fn prepare_run(
         period_s: 1.0 / req.repetition_rate_hz,
         ..default_pulser()
     };
-    let hardware = setup.backend == Backend::Hardware;
     let spec = RunSpec {
         r3dcgi_version: env!("CARGO_PKG_VERSION").into(),
         backend: setup.backend.as_str().into(),
@@ -556,7 +616,9 @@ pub fn prepare_run(
         } else {
             scene.name.clone()
         },
-        scene: Some(scene.to_json()),
+        scene: (!hardware).then(|| scene.to_json()),
+        instrument: Some(nominal),
+        true_instrument,
         layout: layout.resolved_spec(),
         sampling_ratio: req.sampling_ratio,
         patterns: m,
@@ -586,6 +648,8 @@ pub fn prepare_run(
         layout,
         scene,
         faults,
+        nominal: NominalResponse::new(nominal),
+        true_instrument,
         plan,
     })
 }
