@@ -26,8 +26,7 @@ const WAIT: Duration = Duration::from_secs(60);
 fn selector(s: &str) -> Option<DeviceSelector> {
     Some(DeviceSelector {
         selector: s.to_owned(),
-        baud: None,
-        model: None,
+        ..DeviceSelector::default()
     })
 }
 

@@ -12,7 +12,7 @@ use crate::imaging::recon::Method;
 use crate::imaging::response::{InstrumentResponse, NominalResponse};
 use r3dcgi_drivers::{BinSettings, PulserSettings};
 use r3dcgi_instrument::Instrument;
-use r3dcgi_sim::faults::{Fault, Injection};
+use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::{Scene, SimTiming};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -271,7 +271,7 @@ impl RunRequest {
             }
         }
         for f in &faults {
-            let needs = if f.fault == Fault::EnginePanic {
+            let needs = if f.fault.acts_on_simulated_devices() {
                 Backend::Sim
             } else {
                 Backend::Emulated
