@@ -259,7 +259,7 @@ impl From<&crate::error::Error> for RunErrorKind {
             E::Io { .. } => RunErrorKind::Io,
             E::RunFolder { .. } => RunErrorKind::RunFolder,
             E::Rig { .. } => RunErrorKind::Unavailable,
-            E::Layout(_) | E::Scene(_) | E::Physics(_) | E::Invalid { .. } => {
+            E::Layout(_) | E::Scene(_) | E::Physics(_) | E::Instrument(_) | E::Invalid { .. } => {
                 RunErrorKind::InvalidInput
             }
         }
