@@ -146,13 +146,15 @@ pub fn run_limits(config: &Config) -> RunLimits {
     }
 }
 
-/// What a run is measured with on this daemon: its backend, and the simulator's scene or, on
-/// hardware, no scene at all (only the instrument the reconstruction assumes).
+/// What a run is measured with on this daemon: its backend, the simulator's scene (none on
+/// hardware: nothing in front of a real rig is known, so there is no truth to compare with) and
+/// the nominal instrument of every run: the configured `[instrument]` (on the simulated
+/// backends a scene's own instrument sections describe the simulated rig, the true instrument).
 pub fn run_setup(state: &AppState) -> RunSetup {
     let config = state.config();
     let scene = match config.backend {
         Backend::Sim | Backend::Emulated => (*state.runs().scene()).clone(),
-        Backend::Hardware => hardware_instrument_scene(),
+        Backend::Hardware => crate::run::no_scene(),
     };
     RunSetup {
         backend: config.backend,
@@ -160,16 +162,6 @@ pub fn run_setup(state: &AppState) -> RunSetup {
         instrument: Some(config.instrument),
         timing: config.sim_timing,
         limits: run_limits(config),
-    }
-}
-
-/// The instrument of a hardware run, as a scene without targets (nothing in front of a real
-/// rig is known to the daemon, so there is no truth to compare with).
-fn hardware_instrument_scene() -> Scene {
-    Scene {
-        name: String::new(),
-        targets: Vec::new(),
-        instrument: None,
     }
 }
 
@@ -227,7 +219,7 @@ fn parse_request(
             }
             if !skip.contains(&"pulse_energy_j") {
                 if let Err(e) = checked_pulse_energy(
-                    setup.nominal_instrument().laser.pulse_energy_j,
+                    &setup.nominal_instrument(),
                     request.pulse_energy_j,
                     &setup.limits,
                 ) {
@@ -383,7 +375,10 @@ pub async fn list_runs(
         .list(limit, filter)
         .map_err(storage_error)?;
     Ok(Json(RunList {
-        runs: runs.iter().map(RunView::from_record).collect(),
+        runs: runs
+            .iter()
+            .map(|r| RunView::of_daemon(r, state.config().backend))
+            .collect(),
     }))
 }
 

@@ -72,10 +72,11 @@ pub struct RunRequest {
     /// `FAULT@PATTERN`.
     #[serde(default)]
     pub inject: Vec<String>,
-    /// The simulated rig's true instrument, when it should differ from the nominal one the
-    /// reconstruction assumes (the instrument JSON form: `laser`, `receiver`, `detector`,
-    /// `time_offset_ns`, every field optional); `sim` and `emulated` backends only.
-    #[serde(default)]
+    /// The instrument that generates the data on the simulated backends, when it differs from
+    /// the nominal one the reconstruction assumes (instrument-file JSON: `laser`, `receiver`,
+    /// `detector`, `time_offset_ns`); default: the nominal one. Refused on hardware, whose
+    /// true instrument is the rig itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub true_instrument: Option<Instrument>,
 }
@@ -399,11 +400,11 @@ impl RunRequest {
 /// configured one, so a request that declares nothing is still checked against what the rig's
 /// laser is said to deliver.
 pub fn checked_pulse_energy(
-    instrument_pulse_energy_j: f64,
+    instrument: &Instrument,
     requested: Option<f64>,
     limits: &RunLimits,
 ) -> std::result::Result<f64, InvalidField> {
-    let e = requested.unwrap_or(instrument_pulse_energy_j);
+    let e = requested.unwrap_or(instrument.laser.pulse_energy_j);
     let field = if requested.is_some() {
         "pulse_energy_j"
     } else {
@@ -477,10 +478,10 @@ pub fn noise_seed(seed: u64) -> u64 {
 pub struct RunSetup {
     /// Which devices measure it.
     pub backend: Backend,
-    /// The simulated backends: the scene the devices see. Hardware: no targets.
+    /// The simulated backends: the scene the devices see. Hardware: [`no_scene`].
     pub scene: Scene,
-    /// The nominal instrument (the daemon's `[instrument]`); `None`: the scene file's instrument
-    /// sections, else the default instrument.
+    /// The nominal instrument, if the rig has one configured (the daemon's `[instrument]`);
+    /// `None`: the scene's instrument sections, else the default instrument.
     pub instrument: Option<Instrument>,
     /// Timing of the simulated devices (recorded, unused on hardware).
     pub timing: SimTiming,
@@ -489,12 +490,20 @@ pub struct RunSetup {
 }
 
 impl RunSetup {
-    /// The nominal instrument of runs on this setup: its own, else the scene's sections, else
-    /// the default.
+    /// The instrument the run's reconstruction assumes (before the request's pulse energy).
     pub fn nominal_instrument(&self) -> Instrument {
         self.instrument
-            .or(self.scene.instrument)
-            .unwrap_or_default()
+            .unwrap_or_else(|| self.scene.instrument_or_default())
+    }
+}
+
+/// The scene of a hardware run: no targets (nothing in front of a real rig is known, so there
+/// is no truth to compare with) and no instrument sections.
+pub fn no_scene() -> Scene {
+    Scene {
+        name: String::new(),
+        targets: Vec::new(),
+        instrument: None,
     }
 }
 
@@ -509,13 +518,13 @@ pub struct PreparedRun {
     pub layout: Layout,
     /// The scene: its targets (simulated backends; none on hardware).
     pub scene: Scene,
+    /// Faults injected into the simulated or emulated devices.
+    pub faults: Vec<Injection>,
     /// The nominal instrument's response: what the reconstruction assumes.
     pub nominal: NominalResponse,
     /// The true instrument of a simulated rig (what the forward model is built with); `None` on
     /// hardware.
     pub true_instrument: Option<Instrument>,
-    /// Faults injected into the simulated or emulated devices.
-    pub faults: Vec<Injection>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
 }
@@ -573,11 +582,7 @@ pub fn prepare_run(
         .true_instrument
         .or(setup.instrument.and(scene.instrument))
         .unwrap_or(nominal);
-    match checked_pulse_energy(
-        nominal.laser.pulse_energy_j,
-        req.pulse_energy_j,
-        &setup.limits,
-    ) {
+    match checked_pulse_energy(&nominal, req.pulse_energy_j, &setup.limits) {
         Ok(e) => {
             nominal.laser.pulse_energy_j = e;
             // The declared energy is what the laser fires, unless the request says what the
@@ -613,7 +618,7 @@ pub fn prepare_run(
         } else {
             scene.name.clone()
         },
-        scene: Some(scene.to_json()),
+        scene: (!hardware).then(|| scene.to_json()),
         instrument: Some(nominal),
         true_instrument,
         layout: layout.resolved_spec(),
@@ -644,9 +649,9 @@ pub fn prepare_run(
         backend: setup.backend,
         layout,
         scene,
+        faults,
         nominal: NominalResponse::new(nominal),
         true_instrument,
-        faults,
         plan,
     })
 }
