@@ -148,8 +148,8 @@ pub fn run_limits(config: &Config) -> RunLimits {
 
 /// What a run is measured with on this daemon: its backend, the simulator's scene (none on
 /// hardware: nothing in front of a real rig is known, so there is no truth to compare with) and
-/// the nominal instrument, the configured `[instrument]` (on the simulated backends a scene's
-/// own instrument sections make the simulated rig's true instrument).
+/// the nominal instrument of every run: the configured `[instrument]` (on the simulated
+/// backends a scene's own instrument sections describe the simulated rig, the true instrument).
 pub fn run_setup(state: &AppState) -> RunSetup {
     let config = state.config();
     let scene = match config.backend {
