@@ -33,6 +33,9 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
+    /// A calibration is missing, corrupt, or does not fit the run.
+    #[error(transparent)]
+    Calibration(#[from] crate::calibration::CalibrationError),
     /// A run folder's content is inconsistent or unreadable.
     #[error("run folder {path}: {message}")]
     RunFolder {
@@ -52,6 +55,7 @@ impl Error {
             Error::Physics(e) => e.kind(),
             Error::Invalid { .. } => "invalid-input",
             Error::Io { .. } => "io",
+            Error::Calibration(e) => e.kind(),
             Error::RunFolder { .. } => "run-folder",
         }
     }

@@ -6,6 +6,7 @@
 //! CLI over it.
 pub mod acquire;
 pub mod bench;
+pub mod calibration;
 pub mod daemon;
 pub mod error;
 pub mod imaging;

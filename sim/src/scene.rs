@@ -583,7 +583,8 @@ pub struct Scene {
 
 impl Scene {
     /// Names accepted by [`Scene::builtin`], also used in error messages.
-    pub const BUILTIN_NAMES: &'static [&'static str] = &["paper", "pentagram", "cameraman"];
+    pub const BUILTIN_NAMES: &'static [&'static str] =
+        &["paper", "pentagram", "cameraman", "white-panel"];
 
     /// Parses the JSON scene format; image `path`s are relative to `base_dir` (absolute paths
     /// and `builtin:cameraman` are also accepted).
@@ -667,6 +668,11 @@ impl Scene {
                 };
                 vec![solid_target(shape, [0.0, 0.0], 7.0, 1.0)]
             }
+            "white-panel" => vec![white_panel_target(
+                WHITE_PANEL_DISTANCE_M,
+                WHITE_PANEL_REFLECTIVITY,
+                WHITE_PANEL_HALF_SIZE_MM,
+            )],
             _ => {
                 return Err(SceneError::UnknownBuiltin {
                     name: name.to_string(),
@@ -723,6 +729,64 @@ impl Scene {
         d.dedup();
         d
     }
+}
+
+/// Distance of the built-in `white-panel`, m.
+pub const WHITE_PANEL_DISTANCE_M: f64 = 6.0;
+/// Reflectivity of the built-in `white-panel` (a diffuse reflectance standard is about 0.99).
+pub const WHITE_PANEL_REFLECTIVITY: f64 = 0.99;
+/// Half side of the built-in `white-panel`, mm: far larger than any field the DMD can project
+/// (1024 mirrors at a few tenths of a mm), so the panel fills every layout's field.
+pub const WHITE_PANEL_HALF_SIZE_MM: f64 = 500.0;
+
+impl Scene {
+    /// A flat Lambertian panel of `reflectivity` at `distance_m`, `2 half_size_mm` on a side,
+    /// centred on the axis: the calibration target. Out-of-range values are refused naming the
+    /// option, so a calibration never runs on a panel that cannot exist.
+    pub fn white_panel(
+        distance_m: f64,
+        reflectivity: f64,
+        half_size_mm: f64,
+    ) -> Result<Scene, SceneError> {
+        let bad = |field: &str, message: String| SceneError::InvalidValue {
+            field: field.to_string(),
+            message,
+        };
+        if !(distance_m.is_finite() && distance_m > 0.0) {
+            return Err(bad(
+                "distance_m",
+                format!("must be a positive number of metres, got {distance_m}"),
+            ));
+        }
+        if !(reflectivity.is_finite() && reflectivity > 0.0 && reflectivity <= 1.0) {
+            return Err(bad(
+                "reflectivity",
+                format!("must be in (0, 1], got {reflectivity}"),
+            ));
+        }
+        if !(half_size_mm.is_finite() && half_size_mm > 0.0) {
+            return Err(bad(
+                "half_size_mm",
+                format!("must be a positive number of mm, got {half_size_mm}"),
+            ));
+        }
+        let mut scene = Scene::builtin("white-panel")?;
+        scene.targets = vec![white_panel_target(distance_m, reflectivity, half_size_mm)];
+        Ok(scene)
+    }
+}
+
+fn white_panel_target(distance_m: f64, reflectivity: f64, half_size_mm: f64) -> Target {
+    let side = 2.0 * half_size_mm;
+    solid_target(
+        Shape::Rectangle {
+            width_mm: side,
+            height_mm: side,
+        },
+        [0.0, 0.0],
+        distance_m,
+        reflectivity,
+    )
 }
 
 /// A built-in target with the defaults the paper uses (no rotation, unit scale).
@@ -1551,6 +1615,43 @@ mod tests {
                     prop_assert!(b[0] - eps <= x && x <= b[2] + eps && b[1] - eps <= y && y <= b[3] + eps);
                     prop_assert!(x.hypot(y) <= r + eps, "{x},{y} beyond {r}");
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod white_panel_tests {
+    use super::*;
+
+    #[test]
+    fn the_white_panel_is_one_flat_target_filling_any_field() {
+        let s = Scene::load("white-panel").expect("built-in");
+        assert_eq!(s.targets.len(), 1);
+        let t = &s.targets[0];
+        assert_eq!(t.distance_m, WHITE_PANEL_DISTANCE_M);
+        assert_eq!(t.reflectivity_at(0.0, 0.0), WHITE_PANEL_REFLECTIVITY);
+        // The largest field: all 1024 columns at 1 mm per mirror still lie on the panel.
+        assert_eq!(t.reflectivity_at(499.0, -499.0), WHITE_PANEL_REFLECTIVITY);
+        let s = Scene::white_panel(4.5, 0.5, 80.0).expect("panel");
+        assert_eq!(s.name, "white-panel");
+        assert_eq!(s.distances_m(), vec![4.5]);
+        assert_eq!(s.targets[0].reflectivity_at(79.0, 79.0), 0.5);
+        assert_eq!(s.targets[0].reflectivity_at(81.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn impossible_panels_are_refused_naming_the_option() {
+        for (d, r, h, field) in [
+            (0.0, 0.9, 100.0, "distance_m"),
+            (f64::NAN, 0.9, 100.0, "distance_m"),
+            (5.0, 0.0, 100.0, "reflectivity"),
+            (5.0, 1.5, 100.0, "reflectivity"),
+            (5.0, 0.9, -1.0, "half_size_mm"),
+        ] {
+            match Scene::white_panel(d, r, h) {
+                Err(SceneError::InvalidValue { field: f, .. }) => assert_eq!(f, field),
+                other => panic!("{d} {r} {h}: {other:?}"),
             }
         }
     }
