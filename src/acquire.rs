@@ -174,6 +174,22 @@ pub struct AcquisitionPlan {
     pub pulser: PulserSettings,
     /// Histogram time axis.
     pub bins: BinSettings,
+    /// Whether the laser emits ([`LaserUse::Emit`]) or the run measures dark frames.
+    pub laser: LaserUse,
+}
+
+/// What the laser does during a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LaserUse {
+    /// A burst per pattern: the normal run.
+    #[default]
+    Emit,
+    /// Dark frames for a calibration's floor: the pulser is configured but never armed, the
+    /// DMD stays parked, and the detector integrates each frame for as long as a burst of the
+    /// plan would last ([`r3dcgi_drivers::BucketDetector::integrate_dark`]). The patterns
+    /// recorded are all dark.
+    Dark,
 }
 
 /// What an acquisition produced.
@@ -429,6 +445,12 @@ async fn run_patterns(
     if plan.patterns == 0 {
         return Ok(());
     }
+    if plan.laser == LaserUse::Dark {
+        return run_dark_frames(
+            control, dmd, detector, layout, plan, &d, patterns, histograms, sink,
+        )
+        .await;
+    }
     let words = layout.len().div_ceil(64);
     let mut bits = vec![0u64; words];
     let mut next_bits = vec![0u64; words];
@@ -613,6 +635,93 @@ async fn run_patterns(
     Ok(())
 }
 
+/// The dark frames of a [`LaserUse::Dark`] plan. No interlock permit is asked: nothing here
+/// can emit, since the pulser was disarmed at the start and is never armed (a dark run must be
+/// possible exactly when emission is forbidden).
+#[allow(clippy::too_many_arguments)]
+async fn run_dark_frames(
+    control: &RunControl,
+    dmd: &mut Box<dyn Dmd>,
+    detector: &mut Box<dyn r3dcgi_drivers::BucketDetector>,
+    layout: &Layout,
+    plan: &AcquisitionPlan,
+    d: &Deadlines,
+    patterns: &mut PatternSet,
+    histograms: &mut Vec<Histogram>,
+    sink: &mut dyn PatternSink,
+) -> Result<(), StepError> {
+    let me = |e: &r3dcgi_drivers::DmdError| e.kind();
+    let de = |e: &r3dcgi_drivers::DetectorError| e.kind();
+    // Parked mirrors: whatever light leaks in reaches the detector as it would in a bright
+    // frame's background, but no pattern does.
+    step(
+        control,
+        DeviceRole::Dmd,
+        "park",
+        d.setup,
+        None,
+        me,
+        dmd.park(),
+    )
+    .await?;
+    let dark = vec![0u64; layout.len().div_ceil(64)];
+    let (periods, period_s) = (plan.pulser.pulses_per_trigger, plan.pulser.period_s);
+    for m in 0..plan.patterns {
+        if control.reason().is_some() {
+            return Err(StepError::Stopped);
+        }
+        let idx = Some(m as u64);
+        step(
+            control,
+            DeviceRole::Detector,
+            "begin_pattern",
+            d.detector,
+            idx,
+            de,
+            detector.begin_pattern(m as u64),
+        )
+        .await?;
+        step(
+            control,
+            DeviceRole::Detector,
+            "integrate_dark",
+            d.fire,
+            idx,
+            de,
+            detector.integrate_dark(m as u64, periods, period_s),
+        )
+        .await?;
+        let h = step(
+            control,
+            DeviceRole::Detector,
+            "end_pattern",
+            d.detector,
+            idx,
+            de,
+            detector.end_pattern(m as u64),
+        )
+        .await?;
+        if h.counts.len() != plan.bins.bins as usize {
+            return Err(RunError {
+                device: "detector".into(),
+                operation: "end_pattern".into(),
+                kind: ErrorKind::Protocol.as_str().into(),
+                message: format!(
+                    "dark frame {m} has {} bins, expected {}",
+                    h.counts.len(),
+                    plan.bins.bins
+                ),
+                pattern: idx,
+            }
+            .into());
+        }
+        sink.pattern(m, &dark, &h)?;
+        patterns.push_words(&dark);
+        histograms.push(h);
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -733,5 +842,39 @@ mod tests {
         }
         assert!(results[0].iter().any(|h| h.counts.iter().any(|&c| c > 0)));
         assert_eq!(results[0], results[1]);
+    }
+
+    #[tokio::test]
+    async fn a_dark_run_never_arms_the_laser_and_records_the_floor_only() {
+        let scene = Scene::builtin("pentagram").expect("scene");
+        let prepared = run::prepare(&request(PatternFamily::Bernoulli), scene).expect("prepare");
+        let model = run::forward_model(&prepared).expect("model");
+        let world = SimWorld::new(model, prepared.spec.noise_seed, SimTiming::Fast);
+        let mut rig = world.rig();
+        let mut plan = prepared.plan.clone();
+        plan.laser = LaserUse::Dark;
+        plan.patterns = 20;
+        // Enough pulse periods per frame that the floor is about one count per bin.
+        plan.pulser.pulses_per_trigger = 100_000;
+        let stop = Arc::new(AtomicBool::new(false));
+        let out = acquire(&mut rig, &prepared.layout, &plan, stop, |_, _| {}).await;
+        assert_eq!(out.status, RunStatus::Succeeded, "{:?}", out.error);
+        assert_eq!(world.pulses_emitted(), 0);
+        assert_eq!(out.histograms.len(), 20);
+        assert!(out.safety.dmd_parked && out.safety.laser_disarmed);
+        for m in 0..20 {
+            assert!(out.patterns.pattern(m).iter().all(|&w| w == 0));
+        }
+        let detector = r3dcgi_sim::scene::Detector::default();
+        let per_bin = (detector.dark_count_rate_hz + detector.ambient_rate_hz)
+            * plan.bins.bin_width_s
+            * f64::from(plan.pulser.pulses_per_trigger);
+        let total: u64 = out
+            .histograms
+            .iter()
+            .flat_map(|h| h.counts.iter().map(|&c| u64::from(c)))
+            .sum();
+        let mean = total as f64 / (20.0 * f64::from(plan.bins.bins));
+        assert!((mean / per_bin - 1.0).abs() < 0.05, "{mean} vs {per_bin}");
     }
 }

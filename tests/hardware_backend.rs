@@ -331,6 +331,7 @@ async fn an_acquisition_runs_through_the_proxies() {
         family: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
         pulser: pulser_settings(1),
         bins: bins(),
+        laser: r3dcgi::acquire::LaserUse::Emit,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let outcome = acquire(&mut rig, &layout, &plan, stop.clone(), |_, _| {}).await;

@@ -133,4 +133,25 @@ pub trait BucketDetector: Send {
     async fn begin_pattern(&mut self, pattern: u64) -> Result<(), DetectorError>;
     /// Ends pattern `pattern` and returns its histogram.
     async fn end_pattern(&mut self, pattern: u64) -> Result<Histogram, DetectorError>;
+    /// Integrates the open pattern `pattern` as a dark frame: the laser does not emit, and the
+    /// frame lasts as long as a bright one of `sync_periods` pulse periods of `period_s` would,
+    /// so the counts are the floor (dark counts + ambient light) of that exposure.
+    ///
+    /// The default waits that long, which is what a free-running detector needs. A TCSPC unit
+    /// histograms against its sync input: it needs the sync running during the frame (the pulse
+    /// generator's sync channel on, the laser's trigger channel or emission off) or its own
+    /// internal sync at the pulse period; without either it counts nothing.
+    async fn integrate_dark(
+        &mut self,
+        pattern: u64,
+        sync_periods: u32,
+        period_s: f64,
+    ) -> Result<(), DetectorError> {
+        let _ = pattern;
+        let seconds = period_s * f64::from(sync_periods);
+        if seconds.is_finite() && seconds > 0.0 {
+            tokio::time::sleep(std::time::Duration::from_secs_f64(seconds.min(3600.0))).await;
+        }
+        Ok(())
+    }
 }

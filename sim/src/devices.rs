@@ -333,6 +333,25 @@ impl SimWorld {
         }
     }
 
+    /// The open pattern `pattern` integrates `sync_periods` pulse periods with the laser off:
+    /// background counts only (dark + ambient), drawn from the same noise stream a bright frame
+    /// of that pattern would use. `false` when that pattern is not being acquired.
+    pub fn detector_dark(&self, pattern: u64, sync_periods: u32) -> bool {
+        let mut guard = self.lock();
+        let w = &mut *guard;
+        let dark = w.model.illuminate_cells(&[]);
+        match w.acquiring.as_mut() {
+            Some(a) if a.pattern == pattern => {
+                let mut rng = ChaCha8Rng::seed_from_u64(w.noise_seed);
+                rng.set_stream(a.pattern);
+                w.model
+                    .sample_histogram_into(&dark, sync_periods, &mut rng, &mut a.counts);
+                true
+            }
+            _ => false,
+        }
+    }
+
     /// The detector starts integrating pattern `pattern` (any open acquisition is discarded).
     pub fn detector_begin(&self, pattern: u64) {
         let mut w = self.lock();
@@ -589,6 +608,23 @@ impl BucketDetector for SimDetector {
         self.world
             .detector_end(pattern)
             .ok_or(DetectorError::NotAcquiring { pattern })
+    }
+
+    async fn integrate_dark(
+        &mut self,
+        pattern: u64,
+        sync_periods: u32,
+        period_s: f64,
+    ) -> Result<(), DetectorError> {
+        if !self.world.detector_dark(pattern, sync_periods) {
+            return Err(DetectorError::NotAcquiring { pattern });
+        }
+        self.world
+            .pause(Duration::from_secs_f64(
+                (period_s * f64::from(sync_periods)).clamp(0.0, 3600.0),
+            ))
+            .await;
+        Ok(())
     }
 }
 

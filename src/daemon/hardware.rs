@@ -960,6 +960,25 @@ impl BucketDetector for DetectorProxy {
             .settle(&mut slot, "end_pattern", failure(&r, DetectorError::kind));
         r
     }
+
+    async fn integrate_dark(
+        &mut self,
+        pattern: u64,
+        sync_periods: u32,
+        period_s: f64,
+    ) -> Result<(), DetectorError> {
+        let mut slot = self.0.slot.lock().await;
+        let Some(dev) = slot.device.as_deref_mut() else {
+            return Err(DetectorError::Disconnected(self.0.unavailable()));
+        };
+        let r = dev.integrate_dark(pattern, sync_periods, period_s).await;
+        self.0.settle(
+            &mut slot,
+            "integrate_dark",
+            failure(&r, DetectorError::kind),
+        );
+        r
+    }
 }
 
 #[cfg(test)]

@@ -197,6 +197,7 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         family: req.patterns,
         pulser,
         bins: req.bins,
+        laser: crate::acquire::LaserUse::Emit,
     };
     Ok(PreparedRun {
         spec,
