@@ -247,6 +247,8 @@ pub struct Config {
     pub devices: DevicesConfig,
     /// Whether simulated devices run as fast as the CPU allows or take the real devices' time.
     pub sim_timing: SimTiming,
+    /// Which calibration runs use by default, and how old one may be.
+    pub calibration: crate::calibration::store::CalibrationConfig,
 }
 
 impl Default for Config {
@@ -262,6 +264,7 @@ impl Default for Config {
             safety: SafetyConfig::default(),
             devices: DevicesConfig::default(),
             sim_timing: SimTiming::Fast,
+            calibration: Default::default(),
         }
     }
 }
@@ -366,6 +369,9 @@ impl Config {
                 "must be at least 1",
             ));
         }
+        self.calibration
+            .validate()
+            .map_err(|(field, message)| ConfigError::invalid(field, message))?;
         if self.layouts.max_cells == 0 {
             return Err(ConfigError::invalid(
                 "layouts.max_cells",
