@@ -15,6 +15,7 @@
 
 pub mod beam;
 pub mod estimate;
+pub mod procedure;
 pub mod store;
 
 use crate::imaging::layout::{Layout, LayoutSpec};
