@@ -45,12 +45,9 @@ pub struct FitResiduals {
     pub evaluations: usize,
 }
 
-/// Beam radius at `distance_m` for waist `waist_mm` (corrected paper Eq. 4), mm.
-pub fn beam_radius_mm(waist_mm: f64, wavelength_m: f64, distance_m: f64) -> f64 {
-    let w0_m = waist_mm * 1e-3;
-    let z = wavelength_m * distance_m / (PI * w0_m * w0_m);
-    waist_mm * (1.0 + z * z).sqrt()
-}
+/// Beam radius at a distance for a waist (corrected paper Eq. 4): the nominal optics' formula,
+/// shared so that the measured and the nominal response grow the beam the same way.
+pub use r3dcgi_instrument::beam_radius_mm;
 
 /// The waist whose beam has radius `radius_mm` at `distance_m`: of the two solutions the larger
 /// (a collimated beam, as every rig this project drives uses); when no waist reaches that small a

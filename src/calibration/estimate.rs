@@ -346,7 +346,7 @@ mod tests {
         let row: Vec<u32> = (0..200)
             .map(|b| {
                 let a = b as f64 * 1e-10;
-                let f = r3dcgi_sim::physics::gaussian_fraction(t0, sigma, a, a + 1e-10);
+                let f = r3dcgi_instrument::gaussian_fraction(t0, sigma, a, a + 1e-10);
                 (1e7 * f).round() as u32 + 5
             })
             .collect();

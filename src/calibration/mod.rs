@@ -21,9 +21,10 @@ pub mod store;
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::{PatternFamily, PatternSet};
 use crate::imaging::recon::HistogramSet;
+use crate::imaging::response::{FlatFieldKind, InstrumentResponse};
 use beam::BeamFit;
 use r3dcgi_drivers::BinSettings;
-use r3dcgi_sim::physics::SPEED_OF_LIGHT_M_S;
+use r3dcgi_instrument::SPEED_OF_LIGHT_M_S;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -299,8 +300,53 @@ pub struct Calibration {
     /// Floor per bin in counts per pattern on the axis of the run that uses it (see
     /// [`Calibration::for_run`]); by default the calibration's axis and the panel's exposure.
     run_floor: Vec<f64>,
+    /// The floor per pulse smoothed until each bin's estimate rests on enough dark counts
+    /// (see [`smoothed_floor`]).
+    smooth_floor: Vec<f64>,
     /// Cumulative response at the sample edges, for window fractions.
     cdf: Vec<f64>,
+}
+
+/// Dark counts a smoothed floor value should rest on: 400 counts give a 5 % Poisson error.
+const FLOOR_COUNTS_PER_ESTIMATE: f64 = 400.0;
+
+/// The floor per pulse averaged over a centred window of bins wide enough that each value rests
+/// on about [`FLOOR_COUNTS_PER_ESTIMATE`] dark counts (`exposure` = frames x pulses of the dark
+/// run). A raw per-bin floor from a short dark run is mostly zeros and ones; used as it is, the
+/// slice search would take every bin whose floor came out low for a return.
+pub fn smoothed_floor(floor_per_pulse: &[f64], exposure: f64) -> Vec<f64> {
+    let n = floor_per_pulse.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let mean = floor_per_pulse.iter().sum::<f64>() / n as f64;
+    let counts_per_bin = mean * exposure;
+    if !(counts_per_bin > 0.0) {
+        return floor_per_pulse.to_vec();
+    }
+    let width = (FLOOR_COUNTS_PER_ESTIMATE / counts_per_bin).ceil() as usize;
+    if width <= 1 {
+        return floor_per_pulse.to_vec();
+    }
+    if width >= n {
+        return vec![mean; n];
+    }
+    let half = width / 2;
+    let mut prefix = Vec::with_capacity(n + 1);
+    prefix.push(0.0);
+    for v in floor_per_pulse {
+        let last = prefix.last().copied().unwrap_or(0.0);
+        prefix.push(last + v);
+    }
+    (0..n)
+        .map(|b| {
+            // A window that keeps its width at the edges (shifted inwards), so every value rests
+            // on the same number of bins.
+            let lo = b.saturating_sub(half).min(n - width);
+            let hi = lo + width;
+            (prefix[hi] - prefix[lo]) / width as f64
+        })
+        .collect()
 }
 
 /// One panel run's data for [`Calibration::estimate`].
@@ -585,8 +631,12 @@ impl Calibration {
             acc += v;
             cdf.push(acc);
         }
+        let smooth_floor = smoothed_floor(
+            &floor_per_pulse,
+            record.dark.patterns as f64 * f64::from(record.dark.pulses_per_pattern),
+        );
         let k = f64::from(record.panels[0].pulses_per_pattern);
-        let run_floor = floor_per_pulse.iter().map(|f| f * k).collect();
+        let run_floor = smooth_floor.iter().map(|f| f * k).collect();
         Ok(Calibration {
             record,
             floor_per_pulse,
@@ -594,6 +644,7 @@ impl Calibration {
             response,
             dir,
             run_floor,
+            smooth_floor,
             cdf,
         })
     }
@@ -611,8 +662,8 @@ impl Calibration {
             .map(|b| {
                 let t = bins.bin_center_s(b);
                 let i = ((t - cal.offset_s) / cal.bin_width_s).floor();
-                let per_pulse = if i >= 0.0 && (i as usize) < self.floor_per_pulse.len() {
-                    self.floor_per_pulse[i as usize]
+                let per_pulse = if i >= 0.0 && (i as usize) < self.smooth_floor.len() {
+                    self.smooth_floor[i as usize]
                 } else {
                     mean
                 };
@@ -858,6 +909,36 @@ impl Calibration {
             .map(|p| read(&p.flat_file))
             .collect::<Result<Vec<_>, _>>()?;
         Calibration::assemble(record, floor, flats, response, Some(dir.to_path_buf()))
+    }
+}
+
+impl InstrumentResponse for Calibration {
+    fn kind(&self) -> FlatFieldKind {
+        FlatFieldKind::Measured
+    }
+
+    fn flat_field(&self, layout: &Layout, depth_m: f64) -> Vec<f64> {
+        self.flat_field_at(layout, depth_m)
+    }
+
+    fn return_sigma_s(&self) -> f64 {
+        self.record.response.sigma_s
+    }
+
+    fn window_fraction(&self, centroid_s: f64, a_s: f64, b_s: f64) -> f64 {
+        self.measured_window_fraction(centroid_s, a_s, b_s)
+    }
+
+    fn time_zero_s(&self) -> f64 {
+        self.record.time_zero_s
+    }
+
+    fn floor_per_bin(&self) -> Option<&[f64]> {
+        Some(&self.run_floor)
+    }
+
+    fn saturation_counts(&self) -> Option<u32> {
+        self.record.saturation_counts
     }
 }
 

@@ -2,7 +2,7 @@ use super::beam::{BeamFit, FitResiduals};
 use super::*;
 use crate::imaging::layout::LayoutSpec;
 use crate::imaging::recon::for_each_lit;
-use r3dcgi_sim::physics::gaussian_fraction;
+use r3dcgi_instrument::gaussian_fraction;
 
 const BINS: BinSettings = BinSettings {
     bin_width_s: 1e-10,
