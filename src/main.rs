@@ -38,6 +38,8 @@ enum Command {
     },
     /// List the USB and serial devices the drivers can use, and why one cannot be opened.
     Devices(cli::devices::DevicesArgs),
+    /// Calibrate the rig: a dark run and a white-panel run into a calibration folder.
+    Calibrate(cli::calibrate::CalibrateArgs),
     /// Recompute every result of a run folder from spec.json, patterns.npy and histograms.npy.
     Reconstruct(cli::reconstruct::ReconstructArgs),
     /// Run the acquisition daemon (REST API) until SIGINT or SIGTERM.
@@ -81,6 +83,7 @@ fn main() -> ExitCode {
         Command::Ptu { command } => cli::ptu::run(command),
         Command::Devices(args) => cli::devices::run(args),
         Command::Reconstruct(args) => cli::reconstruct::run(args),
+        Command::Calibrate(args) => cli::calibrate::run(args),
         Command::Serve(args) => cli::serve::run(args),
         Command::Bench { command } => cli::bench::run(command),
     }

@@ -15,7 +15,9 @@
 
 pub mod beam;
 pub mod estimate;
+pub mod mismatch;
 pub mod procedure;
+pub mod simulated;
 pub mod store;
 
 use crate::imaging::layout::{Layout, LayoutSpec};
@@ -228,6 +230,14 @@ pub struct PanelRecord {
     pub flat_file: String,
     /// The fitted beam's flat field at `distance_m`, for comparison (same units).
     pub model_file: String,
+    /// The least-squares solve per cell before it was combined with the model (same units).
+    pub measured_file: String,
+    /// Standard deviation of one cell's measured response from shot noise (the same for every
+    /// cell of a multiplexed solve: each carries the noise of the whole panel), same units.
+    pub noise_per_cell: f64,
+    /// Relative accuracy granted to the fitted beam per cell: the misfit the bright cells show
+    /// beyond their noise, at least [`MIN_MODEL_TOLERANCE`].
+    pub model_tolerance: f64,
     /// The least-squares solve.
     pub solve: SolveRecord,
     /// The beam fitted to the flat field.
@@ -284,6 +294,25 @@ pub struct CalibrationRecord {
     pub saturation_counts: Option<u32>,
 }
 
+/// How a run names the calibration it used (`spec.json` `calibration`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationUse {
+    /// The calibration's id.
+    pub id: String,
+    /// Its folder, when it was loaded from one.
+    #[serde(default)]
+    pub path: Option<String>,
+    /// Its digest ([`Calibration::digest`]).
+    pub digest: String,
+    /// When it was measured, UTC.
+    #[serde(default)]
+    pub created_utc: String,
+    /// Warnings about it (a stale calibration used under `on_stale = "warn"`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
+}
+
 /// A loaded or freshly estimated calibration.
 #[derive(Debug, Clone)]
 pub struct Calibration {
@@ -291,8 +320,12 @@ pub struct Calibration {
     pub record: CalibrationRecord,
     /// Dark floor per bin of [`CalibrationRecord::bins`], counts per pulse.
     pub floor_per_pulse: Vec<f64>,
-    /// Measured flat field per panel (same order as the record's panels).
+    /// Flat field per panel at its distance (same order as the record's panels): the measured
+    /// one combined with the fitted beam (see [`combine_with_model`]).
     pub flats: Vec<Vec<f64>>,
+    /// The least-squares solves before the combination (empty when loaded from a folder
+    /// without them).
+    pub raw_flats: Vec<Vec<f64>>,
     /// The instrument response samples.
     pub response: Vec<f64>,
     /// Where it was loaded from or saved to.
@@ -305,6 +338,71 @@ pub struct Calibration {
     smooth_floor: Vec<f64>,
     /// Cumulative response at the sample edges, for window fractions.
     cdf: Vec<f64>,
+}
+
+/// The least relative accuracy granted to the fitted beam per cell.
+pub const MIN_MODEL_TOLERANCE: f64 = 0.005;
+
+/// A measured flat field combined with the fitted beam's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Blend {
+    /// The combined flat field.
+    pub flat: Vec<f64>,
+    /// Shot-noise standard deviation of one measured cell.
+    pub noise: f64,
+    /// Relative accuracy granted to the model.
+    pub tolerance: f64,
+}
+
+/// Combines a measured flat field with the fitted model, cell by cell, weighting each by the
+/// inverse of its variance: the measurement's `noise^2` (the same for every cell, since a
+/// multiplexed solve gives each cell the shot noise of the whole panel) and the model's
+/// `(tolerance F_model)^2`. Bright cells keep their measured value (and so every departure of
+/// the real beam from a Gaussian); cells in the beam's tail, where the shot noise of the panel
+/// would swamp their own small response, lean on the fit.
+///
+/// `noise` is estimated robustly from the residual (median of the squares over the median of a
+/// chi-square with one degree of freedom, 0.455), `tolerance` from the bright cells' misfit
+/// beyond that noise.
+pub fn combine_with_model(measured: &[f64], model: &[f64]) -> Blend {
+    let residual_sq: Vec<f64> = measured
+        .iter()
+        .zip(model)
+        .map(|(m, f)| (m - f).powi(2))
+        .collect();
+    let mut sorted = residual_sq.clone();
+    sorted.sort_by(f64::total_cmp);
+    let noise_var = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0) / 0.455;
+    let noise = noise_var.sqrt();
+    let bright: Vec<usize> = (0..model.len())
+        .filter(|&c| model[c] > 10.0 * noise)
+        .collect();
+    let excess = if bright.is_empty() {
+        0.0
+    } else {
+        bright
+            .iter()
+            .map(|&c| (residual_sq[c] - noise_var).max(0.0) / (model[c] * model[c]))
+            .sum::<f64>()
+            / bright.len() as f64
+    };
+    let tolerance = excess.sqrt().max(MIN_MODEL_TOLERANCE);
+    let flat = measured
+        .iter()
+        .zip(model)
+        .map(|(&m, &f)| {
+            let model_var = (tolerance * f).powi(2);
+            if noise_var <= 0.0 || model_var <= 0.0 {
+                return if noise_var <= 0.0 { m } else { f };
+            }
+            (m / noise_var + f / model_var) / (1.0 / noise_var + 1.0 / model_var)
+        })
+        .collect();
+    Blend {
+        flat,
+        noise,
+        tolerance,
+    }
 }
 
 /// Dark counts a smoothed floor value should rest on: 400 counts give a 5 % Poisson error.
@@ -321,7 +419,7 @@ pub fn smoothed_floor(floor_per_pulse: &[f64], exposure: f64) -> Vec<f64> {
     }
     let mean = floor_per_pulse.iter().sum::<f64>() / n as f64;
     let counts_per_bin = mean * exposure;
-    if !(counts_per_bin > 0.0) {
+    if counts_per_bin.is_nan() || counts_per_bin <= 0.0 {
         return floor_per_pulse.to_vec();
     }
     let width = (FLOOR_COUNTS_PER_ESTIMATE / counts_per_bin).ceil() as usize;
@@ -421,6 +519,7 @@ impl Calibration {
         panels.sort_by(|a, b| a.distance_m.total_cmp(&b.distance_m));
         let mut records = Vec::new();
         let mut flats = Vec::new();
+        let mut raw_flats = Vec::new();
         let mut first_shape = None;
         for (i, panel) in panels.iter().enumerate() {
             if !(panel.distance_m.is_finite() && panel.distance_m > 0.0) {
@@ -479,6 +578,8 @@ impl Calibration {
                     panel.distance_m,
                 ),
             );
+            let model = fit.flat_field(layout, panel.distance_m);
+            let blend = combine_with_model(&solve.flat, &model);
             let time_zero_s = shape.centroid_s - 2.0 * panel.distance_m / SPEED_OF_LIGHT_M_S;
             records.push(PanelRecord {
                 distance_m: panel.distance_m,
@@ -494,6 +595,9 @@ impl Calibration {
                 return_sigma_s: shape.sigma_s,
                 flat_file: format!("flat_{i}.npy"),
                 model_file: format!("flat_model_{i}.npy"),
+                measured_file: format!("flat_measured_{i}.npy"),
+                noise_per_cell: blend.noise,
+                model_tolerance: blend.tolerance,
                 solve: SolveRecord {
                     patterns_used: solve.patterns_used,
                     iterations: solve.iterations,
@@ -502,7 +606,8 @@ impl Calibration {
                 },
                 beam: fit,
             });
-            flats.push(solve.flat);
+            flats.push(blend.flat);
+            raw_flats.push(solve.flat);
             if first_shape.is_none() {
                 first_shape = Some(shape);
             }
@@ -551,7 +656,9 @@ impl Calibration {
             },
             saturation_counts: inputs.saturation_counts,
         };
-        Calibration::assemble(record, floor_per_pulse, flats, shape.shape, None)
+        let mut cal = Calibration::assemble(record, floor_per_pulse, flats, shape.shape, None)?;
+        cal.raw_flats = raw_flats;
+        Ok(cal)
     }
 
     /// Checks the parts against each other and derives the caches.
@@ -640,6 +747,7 @@ impl Calibration {
         Ok(Calibration {
             record,
             floor_per_pulse,
+            raw_flats: Vec::new(),
             flats,
             response,
             dir,
@@ -801,6 +909,17 @@ impl Calibration {
         self.cdf[k] * (1.0 - f) + self.cdf[k + 1] * f
     }
 
+    /// How a run names this calibration.
+    pub fn usage(&self, warnings: Vec<String>) -> CalibrationUse {
+        CalibrationUse {
+            id: self.record.id.clone(),
+            path: self.dir.as_ref().map(|d| d.display().to_string()),
+            digest: self.digest(),
+            created_utc: self.record.created_utc.clone(),
+            warnings,
+        }
+    }
+
     /// The run floor (counts per bin per pattern) this calibration gives.
     pub fn run_floor(&self) -> &[f64] {
         &self.run_floor
@@ -844,6 +963,9 @@ impl Calibration {
         for (p, flat) in self.record.panels.iter().zip(&self.flats) {
             write(&p.flat_file, flat)?;
             write(&p.model_file, &p.beam.flat_field(&layout, p.distance_m))?;
+        }
+        for (p, raw) in self.record.panels.iter().zip(&self.raw_flats) {
+            write(&p.measured_file, raw)?;
         }
         let text = serde_json::to_string_pretty(&self.record)
             .map_err(|e| CalibrationError::io(&dir.join(RECORD_FILE), e))?;
@@ -908,7 +1030,17 @@ impl Calibration {
             .iter()
             .map(|p| read(&p.flat_file))
             .collect::<Result<Vec<_>, _>>()?;
-        Calibration::assemble(record, floor, flats, response, Some(dir.to_path_buf()))
+        // The raw solves are for inspection; a folder without them still calibrates.
+        let raw_flats = record
+            .panels
+            .iter()
+            .map(|p| read(&p.measured_file))
+            .collect::<Result<Vec<_>, _>>()
+            .unwrap_or_default();
+        let mut cal =
+            Calibration::assemble(record, floor, flats, response, Some(dir.to_path_buf()))?;
+        cal.raw_flats = raw_flats;
+        Ok(cal)
     }
 }
 

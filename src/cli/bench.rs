@@ -9,6 +9,17 @@ use std::process::ExitCode;
 /// `r3dcgi bench` subcommands.
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// The instrument-mismatch table: per perturbation of the true instrument, the targets'
+    /// reflectivity and depth errors with the nominal flat field and with a calibration
+    /// measured on that instrument (writes calibration_mismatch.md and .png).
+    Calibration {
+        /// Folder for the runs, calibration_mismatch.md and calibration_mismatch.png.
+        #[arg(long, default_value = "out/calibration")]
+        out: PathBuf,
+        /// Print the rows as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Reconstruction time against image error for every layout, sampling ratio and method
     /// (writes speed_error.csv, .md and .png).
     SpeedError {
@@ -81,6 +92,7 @@ pub enum BenchCommand {
 /// Runs one benchmark.
 pub fn run(command: BenchCommand) -> ExitCode {
     match command {
+        BenchCommand::Calibration { out, json } => bench_calibration(out, json),
         BenchCommand::SpeedError {
             scene,
             out,
@@ -432,4 +444,77 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
     ));
     std::fs::create_dir_all(&dir)?;
     Ok(dir)
+}
+
+/// Runs the mismatch experiment for every perturbation and writes the table and the images
+/// (nominal | calibrated | truth per row).
+fn bench_calibration(out: PathBuf, json: bool) -> ExitCode {
+    use r3dcgi::calibration::mismatch::{
+        composite, run_mismatch, table_markdown, write_comparison_png, MismatchSetup, Perturbation,
+    };
+    let nominal = r3dcgi_instrument::Instrument::default();
+    let setup = MismatchSetup::default();
+    let perturbations = [
+        Perturbation::typical(&nominal),
+        Perturbation::wide_and_noisy(&nominal),
+        Perturbation::weak_laser(&nominal),
+    ];
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: cannot start the runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let mut rows = Vec::new();
+    let mut images = Vec::new();
+    for (i, p) in perturbations.iter().enumerate() {
+        let dir = out.join(format!("case_{i}"));
+        let row = match runtime.block_on(run_mismatch(&setup, p, &dir)) {
+            Ok(r) => r,
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        };
+        let [nominal_dir, calibrated_dir, _] = &row.folders;
+        match (
+            composite(nominal_dir, 64, false),
+            composite(calibrated_dir, 64, false),
+            composite(nominal_dir, 64, true),
+        ) {
+            (Ok(a), Ok(b), Ok(c)) => images.push(vec![a, b, c]),
+            (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        }
+        rows.push(row);
+    }
+    let table = table_markdown(&rows);
+    if let Err(e) = std::fs::write(out.join("calibration_mismatch.md"), &table) {
+        eprintln!("error: {e}");
+        return ExitCode::from(1);
+    }
+    if let Err(e) = write_comparison_png(&out.join("calibration_mismatch.png"), &images, 64) {
+        eprintln!("error: {e}");
+        return ExitCode::from(1);
+    }
+    if json {
+        outln!(
+            "{}",
+            serde_json::to_string_pretty(&rows).unwrap_or_default()
+        );
+    } else {
+        outln!("{table}");
+        outln!(
+            "images (nominal | calibrated | truth): {}",
+            out.join("calibration_mismatch.png").display()
+        );
+    }
+    ExitCode::SUCCESS
 }

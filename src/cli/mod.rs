@@ -14,6 +14,7 @@
 
 pub mod args;
 pub mod bench;
+pub mod calibrate;
 pub mod detector;
 pub mod devices;
 pub mod dmd;

@@ -23,6 +23,13 @@ pub struct ReconstructArgs {
     /// (method cgls only).
     #[arg(long, value_enum, default_value = "discrepancy")]
     cgls_stop: CglsStopArg,
+    /// Reconstruct with this measured calibration (a folder written by `r3dcgi calibrate`):
+    /// its flat field, floor, time zero and response instead of the nominal instrument's.
+    #[arg(long, value_name = "CAL", conflicts_with = "nominal")]
+    calibration: Option<PathBuf>,
+    /// Reconstruct with the nominal instrument even if spec.json names a calibration.
+    #[arg(long)]
+    nominal: bool,
     /// Print summary.json to stdout.
     #[arg(long)]
     json: bool,
@@ -35,13 +42,29 @@ pub fn run(args: ReconstructArgs) -> ExitCode {
         method,
         out,
         cgls_stop,
+        calibration,
+        nominal,
         json,
     } = args;
-    match run::reconstruct_folder_with(
+    let loaded = match calibration
+        .as_deref()
+        .map(r3dcgi::calibration::Calibration::load)
+    {
+        Some(Ok(c)) => Some(c),
+        Some(Err(e)) => return library_error(&e.into()),
+        None => None,
+    };
+    let choice = match (&loaded, nominal) {
+        (Some(c), _) => run::CalibrationChoice::Measured(c),
+        (None, true) => run::CalibrationChoice::Nominal,
+        (None, false) => run::CalibrationChoice::AsRecorded,
+    };
+    match run::reconstruct_folder_calibrated(
         &dir,
         method.map(Into::into),
         cgls_stop.into(),
         out.as_deref(),
+        choice,
     ) {
         Ok(summary) => {
             if json {

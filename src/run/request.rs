@@ -138,12 +138,31 @@ pub struct PreparedRun {
     pub true_instrument: Option<Instrument>,
     /// What the engine acquires.
     pub plan: AcquisitionPlan,
+    /// A measured calibration, when the run uses one (see [`PreparedRun::use_calibration`]).
+    pub calibration: Option<std::sync::Arc<crate::calibration::Calibration>>,
 }
 
 impl PreparedRun {
-    /// What this run's reconstruction knows about the instrument.
+    /// What this run's reconstruction knows about the instrument: the calibration when there is
+    /// one, else the nominal instrument.
     pub fn response(&self) -> &dyn InstrumentResponse {
-        &self.nominal
+        match &self.calibration {
+            Some(c) => c.as_ref(),
+            None => &self.nominal,
+        }
+    }
+
+    /// Makes the run use `calibration` (checked for the layout and age by the caller, which
+    /// passes the warnings to record), expressed on the run's time axis and exposure, and names
+    /// it in the spec.
+    pub fn use_calibration(
+        &mut self,
+        calibration: &crate::calibration::Calibration,
+        warnings: Vec<String>,
+    ) {
+        let matched = calibration.for_run(self.plan.bins, self.plan.pulser.pulses_per_trigger);
+        self.spec.calibration = Some(matched.usage(warnings));
+        self.calibration = Some(std::sync::Arc::new(matched));
     }
 }
 
@@ -210,6 +229,7 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         devices: serde_json::Value::Null,
         injected_faults: req.faults.iter().map(ToString::to_string).collect(),
         daemon: None,
+        calibration: None,
     };
     let plan = AcquisitionPlan {
         patterns: m,
@@ -226,5 +246,6 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         nominal: NominalResponse::new(nominal),
         true_instrument: Some(true_instrument),
         plan,
+        calibration: None,
     })
 }

@@ -162,6 +162,7 @@ pub fn write_results(
         },
         error: outcome.error.clone(),
         safety: Some(outcome.safety.clone()),
+        flat_field: prepared.response().kind(),
     };
     write_json(&dir.join("summary.json"), &summary)?;
     Ok(summary)
@@ -185,9 +186,91 @@ pub fn reconstruct_folder_with(
     cgls_stop: CglsStop,
     out: Option<&Path>,
 ) -> Result<Summary> {
+    reconstruct_folder_calibrated(dir, method, cgls_stop, out, CalibrationChoice::AsRecorded)
+}
+
+/// Which instrument response a folder's reconstruction uses.
+#[derive(Debug, Clone, Copy)]
+pub enum CalibrationChoice<'a> {
+    /// The calibration the spec names, if any (loaded from its folder; an error when that
+    /// folder is gone or no longer holds the same calibration), else the nominal instrument.
+    AsRecorded,
+    /// The nominal instrument, whatever the spec names.
+    Nominal,
+    /// This calibration (checked for the folder's layout).
+    Measured(&'a crate::calibration::Calibration),
+}
+
+/// [`reconstruct_folder_with`] with the instrument response chosen: `spec.json` in `out` then
+/// names the calibration used (or none), and `summary.json` says `flat_field`.
+pub fn reconstruct_folder_calibrated(
+    dir: &Path,
+    method: Option<Method>,
+    cgls_stop: CglsStop,
+    out: Option<&Path>,
+    choice: CalibrationChoice<'_>,
+) -> Result<Summary> {
     let t_start = Instant::now();
-    let folder = read_folder(dir)?;
-    let response = folder.response();
+    let mut folder = read_folder(dir)?;
+    let loaded;
+    let cal: Option<&crate::calibration::Calibration> = match choice {
+        CalibrationChoice::Nominal => None,
+        CalibrationChoice::Measured(c) => Some(c),
+        CalibrationChoice::AsRecorded => match &folder.spec.calibration {
+            None => None,
+            Some(used) => {
+                let path = used.path.as_deref().ok_or_else(|| {
+                    Error::invalid(
+                        "calibration",
+                        format!(
+                            "the run used calibration {} but spec.json records no folder for it; pass --calibration",
+                            used.id
+                        ),
+                    )
+                })?;
+                loaded = crate::calibration::Calibration::load(Path::new(path))?;
+                if loaded.digest() != used.digest {
+                    return Err(Error::invalid(
+                        "calibration",
+                        format!(
+                            "{path} no longer holds the calibration the run used ({} {}, found {}); pass --calibration",
+                            used.id,
+                            used.digest,
+                            loaded.digest()
+                        ),
+                    ));
+                }
+                Some(&loaded)
+            }
+        },
+    };
+    let matched = match cal {
+        Some(c) => {
+            c.check_layout(&folder.layout)?;
+            let m = c.for_run(folder.spec.bins, folder.spec.pulses_per_pattern);
+            let warnings = folder
+                .spec
+                .calibration
+                .as_ref()
+                .filter(|u| u.digest == m.digest())
+                .map(|u| u.warnings.clone())
+                .unwrap_or_default();
+            folder.spec.calibration = Some(m.usage(warnings));
+            Some(m)
+        }
+        None => {
+            folder.spec.calibration = None;
+            None
+        }
+    };
+    let response: &dyn InstrumentResponse = match &matched {
+        Some(m) => m,
+        None => folder.response(),
+    };
+    let spec_changed = matches!(
+        choice,
+        CalibrationChoice::Measured(_) | CalibrationChoice::Nominal
+    );
     let RunFolder {
         spec,
         layout,
@@ -211,6 +294,9 @@ pub fn reconstruct_folder_with(
     if out != dir {
         write_json(&out.join("spec.json"), &spec)?;
         write_raw(out, patterns, histograms)?;
+    } else if spec_changed {
+        // The folder's spec names what its results were reconstructed with.
+        write_json(&out.join("spec.json"), &spec)?;
     }
     let (slices, reconstruct_s) = reconstruct_and_write(
         out, spec, layout, scene, response, patterns, histograms, method, cgls_stop,
@@ -260,6 +346,7 @@ pub fn reconstruct_folder_with(
             .get("safety")
             .and_then(|s| serde_json::from_value::<SafetyRecord>(s.clone()).ok())
             .map(Into::into),
+        flat_field: response.kind(),
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)

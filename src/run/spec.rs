@@ -87,6 +87,9 @@ pub struct RunSpec {
     /// daemon's config (tokens left out).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub daemon: Option<serde_json::Value>,
+    /// The measured calibration the reconstruction used (none: the nominal instrument's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<crate::calibration::CalibrationUse>,
 }
 
 fn external_backend() -> String {
@@ -202,4 +205,6 @@ pub struct Summary {
     pub error: Option<RunError>,
     /// The make-safe at the end of the acquisition.
     pub safety: Option<SafetyReport>,
+    /// Whether the flat field was `measured` (a calibration) or `nominal` (the instrument model).
+    pub flat_field: crate::imaging::response::FlatFieldKind,
 }
