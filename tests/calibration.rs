@@ -2,7 +2,10 @@
 //! differs from the nominal one, reconstructed with the nominal flat field and with a
 //! calibration measured (dark run + white panel) on that same true instrument.
 
-use r3dcgi::calibration::mismatch::{run_mismatch, MismatchRow, MismatchSetup, Perturbation};
+use r3dcgi::calibration::mismatch::{
+    composite, run_mismatch, table_markdown, write_comparison_png, MismatchRow, MismatchSetup,
+    Perturbation,
+};
 use r3dcgi::calibration::{Calibration, SCHEMA_VERSION};
 use r3dcgi_instrument::Instrument;
 
@@ -27,10 +30,8 @@ async fn a_calibration_measured_on_the_true_instrument_removes_the_mismatch() {
     let nominal = Instrument::default();
     let setup = MismatchSetup::default();
     let tmp = tempfile::tempdir().expect("tmp");
-    let tmp = tmp.keep();
-    eprintln!("{}", tmp.display());
     let typical = Perturbation::typical(&nominal);
-    let row = run_mismatch(&setup, &typical, &tmp.join("typical"))
+    let row = run_mismatch(&setup, &typical, &tmp.path().join("typical"))
         .await
         .expect("typical");
     check(&row);
@@ -66,8 +67,48 @@ async fn a_calibration_measured_on_the_true_instrument_removes_the_mismatch() {
     }
 
     let other = Perturbation::wide_and_noisy(&nominal);
-    let row = run_mismatch(&setup, &other, &tmp.join("wide"))
+    let row = run_mismatch(&setup, &other, &tmp.path().join("wide"))
         .await
         .expect("wide");
     check(&row);
+}
+
+/// The README's table and picture (what `r3dcgi bench calibration` prints), for the test
+/// profile's build: `R3DCGI_CALIBRATION_OUT=docs/images cargo test --test calibration --
+/// --ignored`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "writes the README's figures"]
+async fn mismatch_table_for_the_readme() {
+    let Ok(out) = std::env::var("R3DCGI_CALIBRATION_OUT") else {
+        return;
+    };
+    let out = std::path::PathBuf::from(out);
+    let nominal = Instrument::default();
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut rows = Vec::new();
+    let mut images = Vec::new();
+    for (i, p) in [
+        Perturbation::typical(&nominal),
+        Perturbation::wide_and_noisy(&nominal),
+        Perturbation::weak_laser(&nominal),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let row = run_mismatch(&MismatchSetup::default(), p, &tmp.path().join(i.to_string()))
+            .await
+            .expect("run");
+        images.push(vec![
+            composite(&row.folders[0], 64, false).expect("nominal"),
+            composite(&row.folders[1], 64, false).expect("calibrated"),
+            composite(&row.folders[0], 64, true).expect("truth"),
+        ]);
+        rows.push(row);
+    }
+    std::fs::create_dir_all(&out).expect("out");
+    write_comparison_png(&out.join("calibration_mismatch.png"), &images, 64).expect("png");
+    let table = table_markdown(&rows);
+    std::fs::write(out.join("calibration_mismatch.md"), &table).expect("md");
+    println!("{table}");
+    println!("{}", serde_json::to_string_pretty(&rows).expect("json"));
 }
