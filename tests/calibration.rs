@@ -95,9 +95,13 @@ async fn mismatch_table_for_the_readme() {
     .iter()
     .enumerate()
     {
-        let row = run_mismatch(&MismatchSetup::default(), p, &tmp.path().join(i.to_string()))
-            .await
-            .expect("run");
+        let row = run_mismatch(
+            &MismatchSetup::default(),
+            p,
+            &tmp.path().join(i.to_string()),
+        )
+        .await
+        .expect("run");
         images.push(vec![
             composite(&row.folders[0], 64, false).expect("nominal"),
             composite(&row.folders[1], 64, false).expect("calibrated"),

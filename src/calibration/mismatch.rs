@@ -6,12 +6,14 @@
 use super::procedure::{CalibrationPlan, DEFAULT_DARK_FRAMES, DEFAULT_PULSES_PER_PATTERN};
 use super::simulated::{calibrate_simulated, SimulatedBackend, SimulatedCalibration};
 use super::Calibration;
-use crate::acquire::{acquire, RunControl};
+use crate::acquire::RunControl;
 use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::PatternFamily;
 use crate::imaging::recon::Method;
-use crate::run::{self, Backend, CalibrationChoice, CglsStop, SimulateRequest, Summary};
+use crate::run::{
+    self, Backend, CalibrationChoice, CglsStop, RunRequest, SimulateRequest, Summary,
+};
 use r3dcgi_drivers::BinSettings;
 use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::{Scene, SimTiming};
@@ -19,7 +21,6 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::Instant;
 
 /// A way the true instrument differs from the nominal one.
 #[derive(Debug, Clone, PartialEq)]
@@ -180,28 +181,25 @@ pub async fn run_mismatch(
     // The scene run: Hadamard pass pair, so GI inverts exactly and the errors left are the
     // instrument's, not the sampling's.
     let req = SimulateRequest {
+        run: RunRequest {
+            sampling_ratio: CalibrationPlan::panel_patterns_for(n, None) as f64 / n as f64,
+            seed: setup.seed,
+            patterns: PatternFamily::Hadamard,
+            method: Method::Gi,
+            pulses_per_pattern: setup.pulses_per_pattern,
+            bins: bins.bins,
+            bin_width_ps: bins.bin_width_s * 1e12,
+            offset_ns: bins.offset_s * 1e9,
+            image_size: 64,
+            true_instrument: Some(perturbation.true_instrument),
+            ..RunRequest::new(setup.layout.clone())
+        },
         scene: setup.scene.name.clone(),
-        layout: setup.layout.clone(),
-        sampling_ratio: CalibrationPlan::panel_patterns_for(n, None) as f64 / n as f64,
-        seed: setup.seed,
-        patterns: PatternFamily::Hadamard,
-        method: Method::Gi,
-        pulses_per_pattern: setup.pulses_per_pattern,
-        repetition_rate_hz: run::DEFAULT_REPETITION_RATE_HZ,
-        bins,
-        image_size: 64,
         timing: SimTiming::Fast,
         backend: Backend::Sim,
-        faults: Vec::new(),
         out: nominal_dir.clone(),
     };
-    let nominal_summary = simulate_through(
-        &req,
-        setup.scene.clone(),
-        &perturbation.true_instrument,
-        &nominal,
-    )
-    .await?;
+    let nominal_summary = simulate_through(&req, setup.scene.clone()).await?;
     // The calibration: dark run and white panel through the same true instrument.
     let mut plan = CalibrationPlan {
         bins,
@@ -246,37 +244,13 @@ pub async fn run_mismatch(
     })
 }
 
-/// Simulates `req` with the data made by `true_instrument` and the nominal `nominal` assumed.
-async fn simulate_through(
-    req: &SimulateRequest,
-    mut scene: Scene,
-    true_instrument: &Instrument,
-    nominal: &Instrument,
-) -> Result<Summary> {
-    let started = Instant::now();
-    scene.instrument = Some(*nominal);
-    let mut prepared = run::prepare(req, scene)?;
-    prepared.true_instrument = Some(*true_instrument);
-    prepared.spec.true_instrument = Some(*true_instrument);
-    let (mut rig, emulated) = run::open_sim_rig(&prepared, req.backend, &req.faults).await?;
-    prepared.spec.devices = serde_json::to_value(rig.describe()).unwrap_or_default();
-    std::fs::create_dir_all(&req.out).map_err(|e| Error::io(&req.out, e))?;
-    let spec_path = req.out.join("spec.json");
-    let text =
-        serde_json::to_string_pretty(&prepared.spec).map_err(|e| Error::io(&spec_path, e))?;
-    std::fs::write(&spec_path, text).map_err(|e| Error::io(&spec_path, e))?;
-    let t = Instant::now();
+/// Simulates `req` (whose run names the true instrument) on `scene` with the default nominal
+/// instrument assumed, through the same run path as `r3dcgi simulate`.
+async fn simulate_through(req: &SimulateRequest, mut scene: Scene) -> Result<Summary> {
+    scene.instrument = None;
+    let prepared = run::prepare(req, scene)?;
     let stop = Arc::new(AtomicBool::new(false));
-    let outcome = acquire(&mut rig, &prepared.layout, &prepared.plan, stop, |_, _| {}).await;
-    drop(rig);
-    drop(emulated);
-    run::write_results(
-        &req.out,
-        &prepared,
-        &outcome,
-        t.elapsed().as_secs_f64(),
-        started,
-    )
+    run::run_prepared(prepared, None, &req.out, stop, |_, _| {}, &|| Ok(())).await
 }
 
 /// The errors of the reconstruction in run folder `dir` against its truth cells.

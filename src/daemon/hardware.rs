@@ -38,8 +38,9 @@ use tokio::task::JoinHandle;
 
 use super::config::DevicesConfig;
 use crate::rig_open::{
-    detector_plan, dmd_options, dmd_serial, open_detector, open_dmd, open_pulser, pulser_model,
-    pulser_plan, BNC575_MODEL, DMD_MODEL, HISTOGRAM_FRAME_MODEL,
+    configured_detector, detector_model, dmd_options, dmd_serial, open_configured_detector,
+    open_dmd, open_pulser, pulser_model, pulser_plan, BNC575_MODEL, DMD_MODEL,
+    HISTOGRAM_FRAME_MODEL,
 };
 pub use crate::rig_open::{DETECTOR_REPLY_TIMEOUT, PULSER_REPLY_TIMEOUT};
 
@@ -687,24 +688,29 @@ impl HardwareDevices {
             &mut tasks,
         );
 
-        let (detector_label, detector_plan) = match &devices.detector {
-            Some(sel) => (
-                sel.selector.clone(),
-                match detector_plan(sel) {
-                    Ok((port, baud)) => Plan::Connect(move || {
-                        let port = port.clone();
+        let (detector_label, detector_model, detector_plan) = match &devices.detector {
+            Some(sel) => match configured_detector(sel) {
+                Ok(source) => (
+                    sel.selector.clone(),
+                    detector_model(&source),
+                    Plan::Connect(move || {
+                        let source = source.clone();
                         async move {
-                            open_detector(&port, baud)
+                            open_configured_detector(&source)
                                 .await
-                                .map(|d| Box::new(d) as Box<dyn BucketDetector>)
                                 .map_err(|e| e.to_string())
                         }
                     }),
-                    Err(e) => Plan::Unusable(format!("devices.detector: {e}")),
-                },
-            ),
+                ),
+                Err(e) => (
+                    sel.selector.clone(),
+                    HISTOGRAM_FRAME_MODEL,
+                    Plan::Unusable(format!("devices.detector: {e}")),
+                ),
+            },
             None => (
                 String::new(),
+                HISTOGRAM_FRAME_MODEL,
                 Plan::Unusable(not_configured(DeviceRole::Detector)),
             ),
         };
@@ -712,7 +718,7 @@ impl HardwareDevices {
             rt,
             DeviceRole::Detector,
             detector_label,
-            HISTOGRAM_FRAME_MODEL,
+            detector_model,
             detector_plan,
             &mut tasks,
         );
@@ -772,6 +778,31 @@ impl HardwareDevices {
             pulser: Box::new(PulserProxy(self.inner.pulser.clone())),
             detector: Box::new(DetectorProxy(self.inner.detector.clone())),
         })
+    }
+
+    /// Waits until all three devices are connected, for at most `within` (a one-shot command
+    /// that opens the rig and runs at once); past it, the [`HardwareDevices::rig`] refusal that
+    /// names every missing device and its last error.
+    pub async fn wait_connected(&self, within: Duration) -> Result<(), String> {
+        let deadline = Instant::now().checked_add(within);
+        loop {
+            if self.all_connected() {
+                return Ok(());
+            }
+            // Unusable selectors never connect: no point waiting the whole deadline for them.
+            let hopeless = [
+                self.inner.dmd.stopped.load(Ordering::Relaxed) && !self.inner.dmd.is_connected(),
+                self.inner.pulser.stopped.load(Ordering::Relaxed)
+                    && !self.inner.pulser.is_connected(),
+                self.inner.detector.stopped.load(Ordering::Relaxed)
+                    && !self.inner.detector.is_connected(),
+            ]
+            .contains(&true);
+            if hopeless || deadline.is_none_or(|d| Instant::now() >= d) {
+                return self.rig().map(|_| ());
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
     }
 
     /// Stops the supervisors, for shutdown: nothing is reconnected afterwards. Connected
@@ -991,8 +1022,7 @@ mod tests {
         let devices = DevicesConfig {
             pulser: Some(DeviceSelector {
                 selector: "/dev/nonexistent-r3dcgi".into(),
-                baud: None,
-                model: None,
+                ..DeviceSelector::default()
             }),
             ..DevicesConfig::default()
         };

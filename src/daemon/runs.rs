@@ -8,19 +8,19 @@
 //! still make the rig safe. Histograms go to storage as they arrive; a run counts a pattern done
 //! only once its chunk is on disk.
 
-use super::config::{BackendChoice, Config};
+use super::config::Config;
 use super::events::RunEvents;
 use super::hardware::HardwareDevices;
 use super::metrics::Metrics;
 use crate::acquire::{
-    acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunStatus, StopReason,
+    acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunErrorKind, RunStatus,
+    StopReason,
 };
 use crate::imaging::patterns::PatternSet;
 use crate::imaging::recon::HistogramSet;
-use crate::run::{self, Backend, PreparedRun, SimulateRequest};
+use crate::run::{self, Backend, PreparedRun};
 use crate::storage::{self, Catalogue, ChunkWriter, RunRecord, RunState};
 use r3dcgi_drivers::{Histogram, Rig, SafetyReport};
-use r3dcgi_sim::faults::Injection;
 use r3dcgi_sim::Scene;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -72,10 +72,8 @@ pub enum StartError {
 pub struct RunPlan {
     /// The normalised request, as recorded.
     pub request: serde_json::Value,
-    /// The resolved run.
+    /// The resolved run (its faults and backend included).
     pub prepared: PreparedRun,
-    /// Faults for the emulated backend.
-    pub faults: Vec<Injection>,
     /// The client's idempotency key.
     pub idempotency_key: Option<String>,
 }
@@ -110,6 +108,8 @@ pub struct RunView {
     pub first_pattern_unix_s: Option<f64>,
     /// Progress.
     pub progress: Progress,
+    /// The backend that measures (or measured) the run: `sim`, `emulated` or `hardware`.
+    pub backend: String,
     /// The request as posted (normalised).
     #[schema(value_type = Object)]
     pub request: serde_json::Value,
@@ -144,10 +144,27 @@ impl RunView {
                 total: rec.patterns_total,
                 eta_s,
             },
+            backend: rec
+                .summary
+                .as_ref()
+                .and_then(|s| s.get("backend"))
+                .and_then(|b| b.as_str())
+                .unwrap_or_default()
+                .to_owned(),
             request: rec.request.clone(),
             error: rec.error.clone(),
             summary: rec.summary.clone(),
         }
+    }
+
+    /// The view of a record of this daemon: a run without a summary yet (queued, running) is
+    /// measured by the configured backend.
+    pub fn of_daemon(rec: &RunRecord, backend: Backend) -> Self {
+        let mut view = Self::from_record(rec);
+        if view.backend.is_empty() {
+            view.backend = backend.as_str().to_owned();
+        }
+        view
     }
 }
 
@@ -229,6 +246,16 @@ impl RunManager {
     /// files), and starts the hardware supervisors when the backend is `hardware`. Needs a tokio
     /// runtime.
     pub fn open(config: &Config, metrics: Arc<Metrics>) -> Result<Self, storage::StorageError> {
+        Self::open_with_devices(config, metrics, None)
+    }
+
+    /// [`RunManager::open`] with the hardware devices given (`None`: started from the config's
+    /// selectors). Given devices are used on the hardware backend only.
+    pub fn open_with_devices(
+        config: &Config,
+        metrics: Arc<Metrics>,
+        devices: Option<HardwareDevices>,
+    ) -> Result<Self, storage::StorageError> {
         let runs_dir = config.data_dir.join("runs");
         std::fs::create_dir_all(&runs_dir).map_err(|e| storage::StorageError::Io {
             path: runs_dir.display().to_string(),
@@ -262,8 +289,8 @@ impl RunManager {
                 instrument: None,
             })
         });
-        let hardware = (config.backend == BackendChoice::Hardware)
-            .then(|| HardwareDevices::start(&config.devices));
+        let hardware = (config.backend == Backend::Hardware)
+            .then(|| devices.unwrap_or_else(|| HardwareDevices::start(&config.devices)));
         let (shutting_down, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Inner {
@@ -369,7 +396,7 @@ impl RunManager {
             .inner
             .catalogue
             .get(id)?
-            .map(|r| RunView::from_record(&r)))
+            .map(|r| RunView::of_daemon(&r, self.inner.config.backend)))
     }
 
     /// A receiver that turns `true` when the daemon starts shutting down (event streams end).
@@ -461,22 +488,13 @@ impl RunManager {
             finished: done_rx,
             safe: safe_rx,
         }));
-        let view = RunView::from_record(&record);
+        let view = RunView::of_daemon(&record, self.inner.config.backend);
         self.events(&id)
             .publish("state", state_payload(&view), false);
         let manager = self.clone();
-        let faults = plan.faults;
         tokio::spawn(async move {
             manager
-                .run_task(
-                    id,
-                    prepared,
-                    faults,
-                    control,
-                    live,
-                    writer,
-                    (safe_tx, done_tx),
-                )
+                .run_task(id, prepared, control, live, writer, (safe_tx, done_tx))
                 .await;
         });
         Ok(view)
@@ -487,7 +505,6 @@ impl RunManager {
         self,
         id: String,
         prepared: Arc<PreparedRun>,
-        faults: Vec<Injection>,
         control: Arc<RunControl>,
         live: Arc<LiveRun>,
         writer: ChunkWriter,
@@ -506,28 +523,20 @@ impl RunManager {
         self.publish_state(&id, &events, false);
         tracing::info!(run = %id, patterns = prepared.plan.patterns, "run started");
 
-        // The rig: built for this run on the simulated backends, the persistent one on hardware.
+        // The rig: built for this run on the simulated backends, proxies over the supervised
+        // devices on hardware (the one rig-opening place the command line uses too).
         let backend = self.inner.config.backend;
         let mut emulated = None;
-        let rig = match backend {
-            BackendChoice::Sim | BackendChoice::Emulated => {
-                let b = if backend == BackendChoice::Sim {
-                    Backend::Sim
-                } else {
-                    Backend::Emulated
-                };
-                match run::open_sim_rig(&prepared, b, &faults).await {
-                    Ok((rig, e)) => {
-                        emulated = e;
-                        Ok(Some(rig))
-                    }
-                    Err(e) => Err(e.to_string()),
-                }
+        let rig = match run::open_rig(&prepared, self.inner.hardware.as_ref()).await {
+            Ok(opened) => {
+                let (rig, e) = opened.into_parts();
+                emulated = e;
+                Ok(Some(rig))
             }
-            BackendChoice::Hardware => match &self.inner.hardware {
-                Some(hw) => hw.rig().map(Some),
-                None => Err("hardware backend without devices".to_owned()),
-            },
+            Err(e) => Err(match e {
+                crate::Error::Rig { message } => message,
+                other => other.to_string(),
+            }),
         };
         let rig = match rig {
             Ok(r) => r,
@@ -535,7 +544,7 @@ impl RunManager {
                 let error = RunError {
                     device: "rig".into(),
                     operation: "open".into(),
-                    kind: "unavailable".into(),
+                    kind: RunErrorKind::Unavailable,
                     message,
                     pattern: None,
                 };
@@ -618,7 +627,7 @@ impl RunManager {
             }
         };
         // Simulated rigs (and their emulators) live for one run; the hardware rig stays.
-        if backend != BackendChoice::Hardware {
+        if backend != Backend::Hardware {
             let taken = self.inner.rig_slot.lock().await.take();
             drop(taken);
             drop(emulated);
@@ -631,7 +640,7 @@ impl RunManager {
             }
         }
         if let Some(e) = &outcome.error {
-            self.inner.metrics.device_error(&e.device, &e.kind);
+            self.inner.metrics.device_error(&e.device, e.kind.as_str());
         }
         let safety = outcome.safety.clone();
         let _ = safe.send(Some(safety.clone()));
@@ -660,7 +669,7 @@ impl RunManager {
                 Some(outcome.error.clone().unwrap_or(RunError {
                     device: "storage".into(),
                     operation: "write_results".into(),
-                    kind: e.kind().into(),
+                    kind: RunErrorKind::from(&e),
                     message: e.to_string(),
                     pattern: None,
                 })),
@@ -671,7 +680,7 @@ impl RunManager {
                 Some(RunError {
                     device: "engine".into(),
                     operation: "write_results".into(),
-                    kind: "panic".into(),
+                    kind: RunErrorKind::Panic,
                     message: "writing the results panicked (a bug); the stored histograms are kept"
                         .into(),
                     pattern: None,
@@ -715,10 +724,11 @@ impl RunManager {
             error: Some(RunError {
                 device: "engine".into(),
                 operation: "acquire".into(),
-                kind: "panic".into(),
+                kind: RunErrorKind::Panic,
                 message,
                 pattern: None,
             }),
+            retries: Vec::new(),
             safety,
         }
     }
@@ -941,7 +951,7 @@ impl DaemonSink {
         let durable = self.writer.flush().map_err(|e| RunError {
             device: "storage".into(),
             operation: "write_chunk".into(),
-            kind: e.kind().into(),
+            kind: RunErrorKind::from(&e),
             message: e.to_string(),
             pattern: Some(before),
         })?;
@@ -984,7 +994,7 @@ impl PatternSink for DaemonSink {
             .map_err(|e| RunError {
                 device: "storage".into(),
                 operation: "append".into(),
-                kind: e.kind().into(),
+                kind: RunErrorKind::from(&e),
                 message: e.to_string(),
                 pattern: Some(h.pattern),
             })?;
@@ -1028,8 +1038,9 @@ fn state_payload(view: &RunView) -> serde_json::Value {
     })
 }
 
-/// The interlock: the config flag, then the input file if one is configured.
-fn interlock_check(config: &Config) -> Result<(), String> {
+/// The interlock: the config flag, then the input file if one is configured (the daemon asks it
+/// before a run and between patterns; so does `r3dcgi acquire`).
+pub fn interlock_check(config: &Config) -> Result<(), String> {
     if !config.safety.emission_permitted_for(config.backend) {
         return Err("emission is not permitted: safety.emission_permitted is false".into());
     }
@@ -1114,21 +1125,4 @@ fn load_scene_file(data_dir: &Path) -> Option<Scene> {
 pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
     run::materialize_chunks(dir).map_err(|e| e.to_string())?;
     run::reconstruct_folder(dir, None, None).map_err(|e| e.to_string())
-}
-
-/// Converts a simulate-style request into the plan of a run, as the API does.
-pub fn plan_from_request(
-    req: &SimulateRequest,
-    scene: Scene,
-    layout: crate::imaging::layout::Layout,
-    request: serde_json::Value,
-    idempotency_key: Option<String>,
-) -> Result<RunPlan, crate::Error> {
-    let prepared = run::prepare_built(req, scene, layout)?;
-    Ok(RunPlan {
-        request,
-        prepared,
-        faults: req.faults.clone(),
-        idempotency_key,
-    })
 }

@@ -8,7 +8,7 @@ use super::folder::{
 use super::request::PreparedRun;
 use super::spec::{RunSpec, SliceSummary, Summary, Timings};
 use super::MAX_SLICES;
-use crate::acquire::{AcquisitionOutcome, RunError, RunStatus};
+use crate::acquire::{AcquisitionOutcome, Retry, RunError, RunStatus};
 use crate::error::{Error, Result};
 use crate::imaging::layout::Layout;
 use crate::imaging::metrics::{image_metrics, redundancy};
@@ -161,6 +161,7 @@ pub fn write_results(
             total_s: started.elapsed().as_secs_f64(),
         },
         error: outcome.error.clone(),
+        retries: outcome.retries.clone(),
         safety: Some(outcome.safety.clone()),
         flat_field: prepared.response().kind(),
     };
@@ -314,8 +315,7 @@ pub fn reconstruct_folder_calibrated(
     };
     let error = old
         .get("error")
-        .and_then(|e| serde_json::from_value::<RunErrorRecord>(e.clone()).ok())
-        .map(Into::into);
+        .and_then(|e| serde_json::from_value::<RunError>(e.clone()).ok());
     let summary = Summary {
         status,
         backend: spec.backend.clone(),
@@ -342,6 +342,10 @@ pub fn reconstruct_folder_calibrated(
             total_s: t_start.elapsed().as_secs_f64(),
         },
         error,
+        retries: old
+            .get("retries")
+            .and_then(|r| serde_json::from_value::<Vec<Retry>>(r.clone()).ok())
+            .unwrap_or_default(),
         safety: old
             .get("safety")
             .and_then(|s| serde_json::from_value::<SafetyRecord>(s.clone()).ok())
@@ -350,27 +354,6 @@ pub fn reconstruct_folder_calibrated(
     };
     write_json(&out.join("summary.json"), &summary)?;
     Ok(summary)
-}
-
-#[derive(Deserialize)]
-struct RunErrorRecord {
-    device: String,
-    operation: String,
-    kind: String,
-    message: String,
-    pattern: Option<u64>,
-}
-
-impl From<RunErrorRecord> for RunError {
-    fn from(r: RunErrorRecord) -> Self {
-        RunError {
-            device: r.device,
-            operation: r.operation,
-            kind: r.kind,
-            message: r.message,
-            pattern: r.pattern,
-        }
-    }
 }
 
 #[derive(Deserialize)]
@@ -424,7 +407,12 @@ fn reconstruct_and_write(
         // What the slice's estimate was divided by, so an independent implementation can check
         // the estimate without re-deriving the instrument's physics.
         write_f64(&out.join(format!("flat_{k}.npy")), &planned.flat)?;
-        write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
+        // A run without targets (hardware: nothing in front of a real rig is known) has no
+        // truth, so no truth files that would pretend to be one.
+        let has_truth = !scene.targets.is_empty();
+        if has_truth {
+            write_f64(&out.join(format!("truth_cells_{k}.npy")), &truth)?;
+        }
         if let Some((p, q)) = layout.rings_sectors() {
             let lp = &r.cells[layout.fovea_cells()..];
             write_f32(
@@ -435,8 +423,10 @@ fn reconstruct_and_write(
             )?;
         }
         render::write_grey(&out.join(format!("slice_{k}.png")), &image, n)?;
-        let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
-        write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
+        if has_truth {
+            let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
+            write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
+        }
         let facts = SliceFacts {
             scale: planned.scale,
             saturation_counts: settings.saturation_counts.unwrap_or(u32::MAX),
