@@ -37,6 +37,9 @@ pub enum Error {
         /// What went wrong.
         message: String,
     },
+    /// A calibration is missing, corrupt, or does not fit the run.
+    #[error(transparent)]
+    Calibration(#[from] crate::calibration::CalibrationError),
     /// The rig of a run could not be opened (a device missing, an emulator that would not
     /// start).
     #[error("the rig could not be opened: {message}")]
@@ -64,6 +67,7 @@ impl Error {
             Error::Physics(e) => e.kind(),
             Error::Invalid { .. } => "invalid-input",
             Error::Io { .. } => "io",
+            Error::Calibration(e) => e.kind(),
             Error::Rig { .. } => "rig-unavailable",
             Error::RunFolder { .. } => "run-folder",
         }

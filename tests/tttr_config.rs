@@ -238,6 +238,7 @@ async fn the_hardware_backend_measures_through_a_configured_tttr_file() {
             delay_s: 0.0,
         },
         bins: bins(),
+        laser: r3dcgi::acquire::LaserUse::Emit,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let outcome = acquire(&mut rig, &layout, &plan, stop, |_, _| {}).await;

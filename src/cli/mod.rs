@@ -15,6 +15,7 @@
 pub mod acquire;
 pub mod args;
 pub mod bench;
+pub mod calibrate;
 pub mod detector;
 pub mod devices;
 pub mod dmd;

@@ -401,6 +401,8 @@ pub struct Config {
     pub devices: DevicesConfig,
     /// Whether simulated devices run as fast as the CPU allows or take the real devices' time.
     pub sim_timing: SimTiming,
+    /// Which calibration runs use by default, and how old one may be.
+    pub calibration: crate::calibration::store::CalibrationConfig,
     /// The rig's nominal instrument (`[instrument]`): what every daemon run's reconstruction
     /// assumes without a calibration, and what the laser limits are checked on. On the `sim`
     /// backend it is also the simulated rig's true instrument unless a run asks for another.
@@ -420,6 +422,7 @@ impl Default for Config {
             safety: SafetyConfig::default(),
             devices: DevicesConfig::default(),
             sim_timing: SimTiming::Fast,
+            calibration: Default::default(),
             instrument: Instrument::default(),
         }
     }
@@ -525,6 +528,9 @@ impl Config {
                 "must be at least 1",
             ));
         }
+        self.calibration
+            .validate()
+            .map_err(|(field, message)| ConfigError::invalid(field, message))?;
         self.instrument.validate().map_err(|e| {
             let field = e
                 .field()
