@@ -964,6 +964,7 @@ mod tests {
                 pulse_energy_j: None,
                 inject: Vec::new(),
                 true_instrument: None,
+                calibration: None,
             },
             scene: "pentagram".into(),
             timing: SimTiming::Fast,

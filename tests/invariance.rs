@@ -126,6 +126,7 @@ fn simulated_log_polar(rotation_deg: f64, scale: f64, seed: u64) -> Array2<f64> 
             pulse_energy_j: None,
             inject: Vec::new(),
             true_instrument: None,
+            calibration: None,
         },
         scene: scene_path.display().to_string(),
         timing: SimTiming::Fast,

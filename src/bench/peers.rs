@@ -278,6 +278,7 @@ fn simulate_request(options: &PeersOptions, case: &PeerCase, out: &Path) -> Simu
             pulse_energy_j: None,
             inject: Vec::new(),
             true_instrument: None,
+            calibration: None,
         },
         scene: options.scene.clone(),
         timing: SimTiming::Fast,

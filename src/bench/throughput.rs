@@ -81,6 +81,7 @@ pub async fn acquire_in_memory(
             pulse_energy_j: None,
             inject: Vec::new(),
             true_instrument: None,
+            calibration: None,
         },
         scene: scene_name.to_owned(),
         timing: SimTiming::Fast,

@@ -7,6 +7,7 @@ use crate::imaging::layout::Layout;
 use crate::imaging::patterns::{hadamard_size, PatternFamily, PatternSet};
 use crate::imaging::recon::HistogramSet;
 use r3dcgi_drivers::{BinSettings, Histogram, PulserSettings, Rig};
+use r3dcgi_instrument::Instrument;
 use std::sync::Arc;
 
 /// Default pulses per pattern of a calibration: a panel returns thousands of photons per pulse,
@@ -136,6 +137,75 @@ impl MeasuredPanel {
             pulses_per_pattern: plan.pulser.pulses_per_trigger,
         }
     }
+}
+
+/// A calibration on an open rig whose panel the operator has put in place (the hardware
+/// path; the simulated one builds its own world per panel, see [`super::simulated`]).
+#[derive(Debug, Clone)]
+pub struct RigCalibration {
+    /// The layout to calibrate.
+    pub layout: Layout,
+    /// The panel's distance, m (one panel: moving it is the operator's job).
+    pub distance_m: f64,
+    /// The panel's reflectivity.
+    pub reflectivity: f64,
+    /// The rig's nominal instrument (wavelength and the waist the beam fit starts from; the
+    /// detector's saturation count).
+    pub nominal: Instrument,
+    /// The runs' plan.
+    pub plan: CalibrationPlan,
+    /// `hardware` or `emulated`: recorded in `calibration.json`.
+    pub backend: String,
+    /// Creation time, Unix seconds.
+    pub created_unix_s: f64,
+}
+
+/// Runs the dark run, then the panel run, on `rig` and estimates the calibration. `permit` is
+/// the interlock, asked before arming and between patterns as in every run; `progress(stage,
+/// done, total)` follows the two runs.
+pub async fn calibrate_rig(
+    rig: &mut Rig,
+    opts: &RigCalibration,
+    control: &Arc<RunControl>,
+    permit: &(dyn Fn() -> Result<(), String> + Sync),
+    progress: &mut (dyn FnMut(&str, usize, usize) + Send),
+) -> crate::error::Result<super::Calibration> {
+    let devices = serde_json::to_value(rig.describe()).unwrap_or_default();
+    let dark = dark_plan(&opts.plan);
+    let total = dark.patterns;
+    let mut tick = |m: usize| progress("dark", m, total);
+    let (_, dark_histograms) =
+        measure(rig, &opts.layout, &dark, control, permit, &mut tick).await?;
+    let panel = panel_plan(&opts.plan);
+    let total = panel.patterns;
+    let stage = format!("panel {} m", opts.distance_m);
+    let mut tick = |m: usize| progress(&stage, m, total);
+    let (patterns, histograms) =
+        measure(rig, &opts.layout, &panel, control, permit, &mut tick).await?;
+    let measured = MeasuredPanel {
+        distance_m: opts.distance_m,
+        reflectivity: opts.reflectivity,
+        patterns,
+        histograms,
+    };
+    let inputs = super::CalibrationInputs {
+        layout: &opts.layout,
+        bins: opts.plan.bins,
+        dark: &dark_histograms,
+        dark_pulses_per_pattern: opts.plan.pulser.pulses_per_trigger,
+        panels: vec![measured.as_run(&opts.plan)],
+        rig: super::RigRecord {
+            backend: opts.backend.clone(),
+            devices,
+            // A real rig is its own truth: nothing is known of it but what was measured.
+            true_instrument: serde_json::Value::Null,
+        },
+        wavelength_m: opts.nominal.laser.wavelength_m,
+        nominal_waist_mm: opts.nominal.laser.waist_mm,
+        saturation_counts: Some(opts.nominal.detector.saturation_counts_per_bin),
+        created_unix_s: opts.created_unix_s,
+    };
+    Ok(super::Calibration::estimate(&inputs)?)
 }
 
 #[cfg(test)]

@@ -106,13 +106,23 @@ pub async fn calibrate_simulated(
     control: &Arc<RunControl>,
     progress: &mut (dyn FnMut(&str, usize, usize) + Send),
 ) -> Result<Calibration> {
+    calibrate_simulated_with(opts, control, &|| Ok(()), progress).await
+}
+
+/// [`calibrate_simulated`] asking `permit` (an interlock) before arming and between patterns,
+/// as the daemon does for every run on every backend.
+pub async fn calibrate_simulated_with(
+    opts: &SimulatedCalibration,
+    control: &Arc<RunControl>,
+    permit: &(dyn Fn() -> std::result::Result<(), String> + Sync),
+    progress: &mut (dyn FnMut(&str, usize, usize) + Send),
+) -> Result<Calibration> {
     if opts.distances_m.is_empty() {
         return Err(Error::invalid(
             "distance-m",
             "give at least one panel distance",
         ));
     }
-    let permit = || Ok(());
     let mut panels = Vec::with_capacity(opts.distances_m.len());
     let mut dark = None;
     let mut devices = serde_json::Value::Null;
@@ -126,7 +136,7 @@ pub async fn calibrate_simulated(
             let total = plan.patterns;
             let mut tick = |m: usize| progress("dark", m, total);
             let (_, histograms) =
-                measure(&mut rig, &opts.layout, &plan, control, &permit, &mut tick).await?;
+                measure(&mut rig, &opts.layout, &plan, control, permit, &mut tick).await?;
             dark = Some(histograms);
         }
         let plan = panel_plan(&opts.plan);
@@ -134,7 +144,7 @@ pub async fn calibrate_simulated(
         let stage = format!("panel {distance} m");
         let mut tick = |m: usize| progress(&stage, m, total);
         let (patterns, histograms) =
-            measure(&mut rig, &opts.layout, &plan, control, &permit, &mut tick).await?;
+            measure(&mut rig, &opts.layout, &plan, control, permit, &mut tick).await?;
         drop(rig);
         drop(emulators);
         panels.push(MeasuredPanel {

@@ -41,6 +41,30 @@ impl CalibrationConfig {
     }
 }
 
+/// The store of a data directory: `<data_dir>/calibrations`, where the daemon (and `r3dcgi
+/// calibrate --config`) keep calibrations, one folder per id.
+pub fn store_dir(data_dir: &Path) -> PathBuf {
+    data_dir.join("calibrations")
+}
+
+/// A folder for a new calibration `id` in `store`: `<store>/<id>`, or `<id>-2`, `<id>-3`, ... when
+/// that is taken (two calibrations in the same second); the id to record is the folder's name.
+pub fn new_folder(store: &Path, id: &str) -> (String, PathBuf) {
+    let mut n = 1u32;
+    loop {
+        let candidate = if n == 1 {
+            id.to_owned()
+        } else {
+            format!("{id}-{n}")
+        };
+        let dir = store.join(&candidate);
+        if !dir.exists() || n >= 10_000 {
+            return (candidate, dir);
+        }
+        n += 1;
+    }
+}
+
 /// One calibration as a listing shows it.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct CalibrationListing {

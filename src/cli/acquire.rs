@@ -92,7 +92,17 @@ pub fn run(args: AcquireArgs) -> ExitCode {
         timing: config.sim_timing,
         limits,
     };
-    let prepared = match run::prepare_run(&request, setup, built) {
+    let store = r3dcgi::calibration::store::store_dir(&config.data_dir);
+    let prepared = match run::prepare_run(&request, setup, built).and_then(|mut p| {
+        p.apply_calibration(
+            request.calibration.as_deref(),
+            &config.calibration,
+            Some(&store),
+            r3dcgi::storage::now_unix_s(),
+        )
+        .map_err(|e| vec![e])?;
+        Ok(p)
+    }) {
         Ok(p) => p,
         Err(errors) => {
             for e in &errors {

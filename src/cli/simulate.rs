@@ -65,6 +65,12 @@ pub struct RunArgs {
     /// `usb-disconnect@50` on the emulated one (repeatable).
     #[arg(long = "inject", value_name = "FAULT@PATTERN")]
     pub inject: Vec<String>,
+    /// Reconstruct with this measured calibration: a folder written by `r3dcgi calibrate` (with
+    /// `acquire`, also an id of the config's store, `<data_dir>/calibrations`); `none` forces
+    /// the nominal instrument. Default: nominal (`acquire`: the config's `[calibration]
+    /// default`, else the store's latest for the layout, else nominal).
+    #[arg(long, value_name = "CAL")]
+    pub calibration: Option<String>,
     /// Run folder to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -91,6 +97,7 @@ impl RunArgs {
             image_size: self.image_size,
             inject: self.inject.clone(),
             true_instrument: None,
+            calibration: self.calibration.clone(),
         }
     }
 }

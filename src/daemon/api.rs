@@ -4,6 +4,7 @@
 //! `openapi.json`, checked by a test) cannot drift from the code.
 
 use super::auth;
+use super::calibrations_api;
 use super::config::BackendChoice;
 use super::problem::{ApiError, FieldError, Problem};
 use super::runs::{Progress, RunView, SafetyStopReport};
@@ -162,7 +163,10 @@ pub struct Devices {
         runs_api::safety_stop,
         runs_api::get_scene,
         runs_api::put_scene,
-        runs_api::metrics
+        runs_api::metrics,
+        calibrations_api::post_calibration,
+        calibrations_api::list_calibrations,
+        calibrations_api::get_calibration
     ),
     components(schemas(
         Health,
@@ -180,7 +184,10 @@ pub struct Devices {
         runs_api::SceneView,
         RunView,
         Progress,
-        SafetyStopReport
+        SafetyStopReport,
+        calibrations_api::CalibrationRequest,
+        calibrations_api::CalibrationList,
+        crate::calibration::store::CalibrationListing
     )),
     modifiers(&BearerSecurity),
     security(("bearer" = [])),
@@ -189,6 +196,7 @@ pub struct Devices {
          (name = "runs", description = "Acquisitions: one at a time"),
          (name = "results", description = "What a run produced"),
          (name = "safety", description = "Make the rig safe"),
+         (name = "calibrations", description = "Measured calibrations of the rig (dark floor, flat field, time zero, response)"),
          (name = "simulator", description = "The simulated scene"))
 )]
 pub struct ApiDoc;
@@ -242,6 +250,14 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/v1/runs/{id}/{file}", get(runs_api::run_result))
         .route("/v1/safety/stop", post(runs_api::safety_stop))
+        .route(
+            "/v1/calibrations",
+            post(calibrations_api::post_calibration).get(calibrations_api::list_calibrations),
+        )
+        .route(
+            "/v1/calibrations/{id}",
+            get(calibrations_api::get_calibration),
+        )
         .route(
             "/v1/sim/scene",
             get(runs_api::get_scene).put(runs_api::put_scene),

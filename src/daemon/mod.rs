@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod auth;
+pub mod calibrations_api;
 pub mod config;
 pub mod events;
 pub mod hardware;

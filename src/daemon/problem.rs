@@ -106,6 +106,34 @@ pub enum ApiError {
         /// That run.
         active_run: String,
     },
+    /// A calibration holds the instrument.
+    #[error("the instrument is busy with a calibration; wait for it to end")]
+    CalibrationInProgress,
+    /// The calibration id is not a valid id.
+    #[error("`{id}` is not a calibration id (letters, digits, `-`, `_`, `.`; not starting with `.`)")]
+    InvalidCalibrationId {
+        /// What was given.
+        id: String,
+    },
+    /// No calibration has this id.
+    #[error("no calibration `{id}`")]
+    CalibrationNotFound {
+        /// The id.
+        id: String,
+    },
+    /// The calibration sequence ran but failed (a device, the interlock, or data that allow no
+    /// estimate); nothing was stored.
+    #[error("{message}")]
+    CalibrationFailed {
+        /// Why.
+        message: String,
+    },
+    /// The calibration did not end within its deadline; it was stopped and the rig made safe.
+    #[error("the calibration did not end within {seconds} s; it was stopped and nothing was stored")]
+    CalibrationTimeout {
+        /// The deadline, s.
+        seconds: u64,
+    },
     /// The interlock does not permit emission.
     #[error("{message}")]
     InterlockOpen {
@@ -204,7 +232,11 @@ impl ApiError {
             ApiError::UnsupportedMediaType { .. } => "unsupported-media-type",
             ApiError::MalformedBody { .. } => "malformed-body",
             ApiError::InvalidRequest { .. } => "invalid-request",
-            ApiError::InstrumentBusy { .. } => "instrument-busy",
+            ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "instrument-busy",
+            ApiError::InvalidCalibrationId { .. } => "invalid-calibration-id",
+            ApiError::CalibrationNotFound { .. } => "calibration-not-found",
+            ApiError::CalibrationFailed { .. } => "calibration-failed",
+            ApiError::CalibrationTimeout { .. } => "calibration-timeout",
             ApiError::InterlockOpen { .. } => "interlock",
             ApiError::DeviceUnavailable { .. } => "device-unavailable",
             ApiError::ShuttingDown => "shutting-down",
@@ -231,11 +263,13 @@ impl ApiError {
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::MalformedBody { .. }
             | ApiError::InvalidRunId { .. }
-            | ApiError::InvalidIdempotencyKey { .. } => StatusCode::BAD_REQUEST,
+            | ApiError::InvalidIdempotencyKey { .. }
+            | ApiError::InvalidCalibrationId { .. } => StatusCode::BAD_REQUEST,
             ApiError::InvalidRequest { .. } | ApiError::IdempotencyKeyReused { .. } => {
                 StatusCode::UNPROCESSABLE_ENTITY
             }
             ApiError::InstrumentBusy { .. }
+            | ApiError::CalibrationInProgress
             | ApiError::InterlockOpen { .. }
             | ApiError::RunNotFinished { .. }
             | ApiError::RunFinished { .. }
@@ -243,7 +277,13 @@ impl ApiError {
             ApiError::DeviceUnavailable { .. } | ApiError::ShuttingDown => {
                 StatusCode::SERVICE_UNAVAILABLE
             }
-            ApiError::RunNotFound { .. } | ApiError::ResultNotFound { .. } => StatusCode::NOT_FOUND,
+            ApiError::RunNotFound { .. }
+            | ApiError::ResultNotFound { .. }
+            | ApiError::CalibrationNotFound { .. } => StatusCode::NOT_FOUND,
+            // The rig could not complete the sequence: the server's failure, but not a bug, so
+            // the detail is shown (it names the device and operation).
+            ApiError::CalibrationFailed { .. } => StatusCode::BAD_GATEWAY,
+            ApiError::CalibrationTimeout { .. } => StatusCode::GATEWAY_TIMEOUT,
             ApiError::Storage { .. } | ApiError::Internal { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
@@ -260,7 +300,11 @@ impl ApiError {
             ApiError::UnsupportedMediaType { .. } => "Unsupported media type",
             ApiError::MalformedBody { .. } => "Malformed body",
             ApiError::InvalidRequest { .. } => "Invalid request",
-            ApiError::InstrumentBusy { .. } => "Instrument busy",
+            ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "Instrument busy",
+            ApiError::InvalidCalibrationId { .. } => "Invalid calibration id",
+            ApiError::CalibrationNotFound { .. } => "Calibration not found",
+            ApiError::CalibrationFailed { .. } => "Calibration failed",
+            ApiError::CalibrationTimeout { .. } => "Calibration timed out",
             ApiError::InterlockOpen { .. } => "Emission not permitted",
             ApiError::DeviceUnavailable { .. } => "Device unavailable",
             ApiError::ShuttingDown => "Shutting down",
@@ -287,6 +331,7 @@ impl ApiError {
             | ApiError::ResultNotFound { id, .. }
             | ApiError::RunNotFinished { id, .. }
             | ApiError::RunFinished { id, .. } => Some(format!("/v1/runs/{id}")),
+            ApiError::CalibrationNotFound { id } => Some(format!("/v1/calibrations/{id}")),
             _ => None,
         };
         Problem {

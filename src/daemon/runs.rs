@@ -57,6 +57,9 @@ pub enum StartError {
     /// A device of the hardware backend is not connected.
     #[error("{0}")]
     Unavailable(String),
+    /// A calibration holds the rig.
+    #[error("the instrument is busy with a calibration; wait for it to end")]
+    Calibrating,
     /// The daemon is shutting down.
     #[error("the daemon is shutting down")]
     ShuttingDown,
@@ -168,6 +171,25 @@ impl RunView {
     }
 }
 
+/// The rig reserved for a calibration; runs are refused until it is dropped.
+pub struct CalibrationReservation {
+    manager: RunManager,
+    control: Arc<RunControl>,
+}
+
+impl CalibrationReservation {
+    /// The calibration's control: stopped by a safety stop or a shutdown.
+    pub fn control(&self) -> &Arc<RunControl> {
+        &self.control
+    }
+}
+
+impl Drop for CalibrationReservation {
+    fn drop(&mut self) {
+        self.manager.set_calibration_control(None);
+    }
+}
+
 /// What a safety stop did.
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct SafetyStopReport {
@@ -182,7 +204,8 @@ pub struct SafetyStopReport {
     /// Time from the request to the rig being safe, s.
     pub latency_s: f64,
     /// What was made safe: `run` (the active run's rig), `idle-rig` (the hardware rig with no
-    /// run) or `nothing-open` (simulated backends keep no rig between runs).
+    /// run), `calibration` (the rig of the calibration it stopped) or `nothing-open` (simulated
+    /// backends keep no rig between runs).
     pub scope: String,
 }
 
@@ -217,6 +240,9 @@ struct Inner {
     hardware: Option<HardwareDevices>,
     rig_slot: Arc<tokio::sync::Mutex<Option<Rig>>>,
     active: Mutex<Option<ActiveRun>>,
+    /// The control of the calibration holding the rig, if one does (see
+    /// [`RunManager::begin_calibration`]).
+    calibrating: Mutex<Option<Arc<RunControl>>>,
     events: Mutex<HashMap<String, Arc<RunEvents>>>,
     scene: RwLock<Arc<Scene>>,
     shutting_down: watch::Sender<bool>,
@@ -301,6 +327,7 @@ impl RunManager {
                 hardware,
                 rig_slot: Arc::new(tokio::sync::Mutex::new(None)),
                 active: Mutex::new(None),
+                calibrating: Mutex::new(None),
                 events: Mutex::new(HashMap::new()),
                 scene: RwLock::new(Arc::new(scene)),
                 shutting_down,
@@ -411,31 +438,7 @@ impl RunManager {
         if *self.inner.shutting_down.borrow() {
             return Err(StartError::ShuttingDown);
         }
-        if let Some(active) = self.active_id() {
-            return Err(StartError::Busy { active });
-        }
-        self.interlock_permits().map_err(StartError::Interlock)?;
-        if let Some(hw) = &self.inner.hardware {
-            if !hw.all_connected() {
-                let down: Vec<String> = hw
-                    .status()
-                    .into_iter()
-                    .filter(|d| d.state != "connected")
-                    .map(|d| {
-                        format!(
-                            "{} ({}): {}",
-                            d.role,
-                            d.selector,
-                            d.last_error.unwrap_or_else(|| d.state.clone())
-                        )
-                    })
-                    .collect();
-                return Err(StartError::Unavailable(format!(
-                    "devices not connected: {}",
-                    down.join("; ")
-                )));
-            }
-        }
+        self.check_rig_free()?;
         let id = storage::new_run_id();
         let dir = self.run_dir(&id);
         let mut prepared = plan.prepared;
@@ -498,6 +501,93 @@ impl RunManager {
                 .await;
         });
         Ok(view)
+    }
+
+    /// Whether the rig may be given to a new run or calibration now: no run active, no
+    /// calibration, the interlock permitting, every hardware device connected. Called under
+    /// `create_lock`, so a run and a calibration cannot both pass it.
+    fn check_rig_free(&self) -> Result<(), StartError> {
+        if let Some(active) = self.active_id() {
+            return Err(StartError::Busy { active });
+        }
+        if self.calibration_control().is_some() {
+            return Err(StartError::Calibrating);
+        }
+        self.interlock_permits().map_err(StartError::Interlock)?;
+        if let Some(hw) = &self.inner.hardware {
+            if !hw.all_connected() {
+                let down: Vec<String> = hw
+                    .status()
+                    .into_iter()
+                    .filter(|d| d.state != "connected")
+                    .map(|d| {
+                        format!(
+                            "{} ({}): {}",
+                            d.role,
+                            d.selector,
+                            d.last_error.unwrap_or_else(|| d.state.clone())
+                        )
+                    })
+                    .collect();
+                return Err(StartError::Unavailable(format!(
+                    "devices not connected: {}",
+                    down.join("; ")
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    fn calibration_control(&self) -> Option<Arc<RunControl>> {
+        match self.inner.calibrating.lock() {
+            Ok(c) => c.clone(),
+            Err(p) => p.into_inner().clone(),
+        }
+    }
+
+    fn set_calibration_control(&self, control: Option<Arc<RunControl>>) {
+        match self.inner.calibrating.lock() {
+            Ok(mut c) => *c = control,
+            Err(p) => *p.into_inner() = control,
+        }
+    }
+
+    /// Reserves the rig for a calibration under the same rules as a run ([`RunManager::start`]):
+    /// refused while a run or another calibration holds it, while the interlock forbids
+    /// emission, on hardware while a device is disconnected, and once shutting down. Runs are
+    /// refused ([`StartError::Calibrating`]) until the returned reservation is dropped; a safety
+    /// stop or a shutdown stops the calibration through its control.
+    pub async fn begin_calibration(&self) -> Result<CalibrationReservation, StartError> {
+        let _guard = self.inner.create_lock.lock().await;
+        if *self.inner.shutting_down.borrow() {
+            return Err(StartError::ShuttingDown);
+        }
+        self.check_rig_free()?;
+        let control = RunControl::new();
+        self.set_calibration_control(Some(control.clone()));
+        Ok(CalibrationReservation {
+            manager: self.clone(),
+            control,
+        })
+    }
+
+    /// The hardware rig for a calibration (the one runs use, or a new one over the supervised
+    /// devices); `None` on the simulated backends, whose calibrations build their own worlds.
+    /// Give it back with [`RunManager::return_hardware_rig`].
+    pub async fn take_hardware_rig(&self) -> Result<Option<Rig>, String> {
+        let Some(hw) = &self.inner.hardware else {
+            return Ok(None);
+        };
+        let mut slot = self.inner.rig_slot.lock().await;
+        match slot.take() {
+            Some(rig) => Ok(Some(rig)),
+            None => hw.rig().map(Some),
+        }
+    }
+
+    /// Puts the hardware rig back for the next run.
+    pub async fn return_hardware_rig(&self, rig: Rig) {
+        *self.inner.rig_slot.lock().await = Some(rig);
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -841,6 +931,24 @@ impl RunManager {
                 scope: "run".into(),
             };
         }
+        if let Some(control) = self.calibration_control() {
+            // The calibration's engine makes its rig safe as it stops; wait (bounded) for it to
+            // give the rig back, then make safe what is open.
+            control.stop(StopReason::SafetyStop);
+            let deadline = Instant::now() + SAFETY_STOP_WAIT;
+            while self.calibration_control().is_some() && Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            let report = self.make_safe_slot().await;
+            return SafetyStopReport {
+                stopped_run: None,
+                laser_disarmed: report.laser_disarmed,
+                dmd_parked: report.dmd_parked,
+                errors: report.errors,
+                latency_s: t.elapsed().as_secs_f64(),
+                scope: "calibration".into(),
+            };
+        }
         let has_rig = self.inner.rig_slot.lock().await.is_some() || self.inner.hardware.is_some();
         let report = self.make_safe_slot().await;
         SafetyStopReport {
@@ -857,6 +965,9 @@ impl RunManager {
     /// then the idle rig is made safe and the supervisors stopped. Bounded by [`SHUTDOWN_WAIT`].
     pub async fn shutdown(&self) {
         let _ = self.inner.shutting_down.send(true);
+        if let Some(control) = self.calibration_control() {
+            control.stop(StopReason::Shutdown);
+        }
         if let Some(active) = self.active() {
             tracing::info!(run = %active.id, "shutting down: interrupting the active run");
             active.control.stop(StopReason::Shutdown);

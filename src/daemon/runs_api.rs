@@ -197,7 +197,18 @@ fn parse_request(
     };
     match layout {
         Some(layout) if errors.is_empty() => {
-            let prepared = prepare_run(&request, setup, layout).map_err(field_errors)?;
+            let mut prepared = prepare_run(&request, setup, layout).map_err(field_errors)?;
+            // The run's calibration: the one it names, else the daemon's default (configured,
+            // else the latest of this layout), checked for the layout and the age.
+            let config = state.config();
+            prepared
+                .apply_calibration(
+                    request.calibration.as_deref(),
+                    &config.calibration,
+                    Some(&crate::calibration::store::store_dir(&config.data_dir)),
+                    storage::now_unix_s(),
+                )
+                .map_err(|e| field_errors(vec![e]))?;
             let mut recorded = request;
             recorded.pulse_energy_j = Some(prepared.nominal.instrument.laser.pulse_energy_j);
             let normalised = serde_json::to_value(&recorded)
@@ -332,6 +343,7 @@ pub async fn post_run(
         Err(StartError::Busy { active }) => Err(ApiError::InstrumentBusy { active_run: active }),
         Err(StartError::Interlock(message)) => Err(ApiError::InterlockOpen { message }),
         Err(StartError::Unavailable(message)) => Err(ApiError::DeviceUnavailable { message }),
+        Err(StartError::Calibrating) => Err(ApiError::CalibrationInProgress),
         Err(StartError::ShuttingDown) => Err(ApiError::ShuttingDown),
         Err(StartError::Storage(storage::StorageError::DuplicateIdempotencyKey {
             key,

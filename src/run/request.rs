@@ -5,6 +5,7 @@
 use super::spec::{default_pulser, RunSpec};
 use super::{MAX_PATTERNS, MAX_REPETITION_RATE_HZ};
 use crate::acquire::AcquisitionPlan;
+use crate::calibration::store::{choose_for_run, CalibrationConfig};
 use crate::error::{Error, Result};
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::imaging::patterns::PatternFamily;
@@ -79,7 +80,19 @@ pub struct RunRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
     pub true_instrument: Option<Instrument>,
+    /// The measured calibration the reconstruction uses: a calibration id of the daemon's
+    /// store (`GET /v1/calibrations`) or a calibration folder written by `r3dcgi calibrate`;
+    /// `"none"` forces the nominal instrument. Absent or null: the daemon's `[calibration]
+    /// default`, else its latest calibration of the run's layout, else nominal (the command
+    /// line has no store: nominal). A calibration of another layout, or older than `[calibration]
+    /// max_age_hours`, is refused (or, with `on_stale = "warn"`, used and warned about).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<String>,
 }
+
+/// The `calibration` of a request that forces the nominal instrument, even where a default
+/// calibration exists.
+pub const NO_CALIBRATION: &str = "none";
 
 fn default_sampling_ratio() -> f64 {
     0.5
@@ -194,6 +207,7 @@ impl RunRequest {
             image_size: default_image_size(),
             inject: Vec::new(),
             true_instrument: None,
+            calibration: None,
         }
     }
 
@@ -554,6 +568,43 @@ impl PreparedRun {
         self.spec.calibration = Some(matched.usage(warnings));
         self.calibration = Some(std::sync::Arc::new(matched));
     }
+
+    /// Resolves which calibration this run uses and makes it use it: `requested` (the
+    /// request's `calibration`: an id in `store` or a folder; [`NO_CALIBRATION`] for none), else
+    /// the configured default, else the newest calibration of the run's layout in `store`, else
+    /// none (nominal). One of another layout, or stale under [`StalePolicy::Refuse`], is an
+    /// invalid `calibration` naming why.
+    ///
+    /// [`StalePolicy::Refuse`]: crate::calibration::StalePolicy::Refuse
+    pub fn apply_calibration(
+        &mut self,
+        requested: Option<&str>,
+        config: &CalibrationConfig,
+        store: Option<&std::path::Path>,
+        now_unix_s: f64,
+    ) -> std::result::Result<(), InvalidField> {
+        if requested == Some(NO_CALIBRATION) {
+            return Ok(());
+        }
+        let chosen = choose_for_run(requested, config, store, &self.layout, now_unix_s)
+            .map_err(|e| {
+                let origin = match (requested, &config.default) {
+                    (None, Some(d)) => format!("the configured [calibration] default `{d}`: "),
+                    (None, None) => "the latest calibration of this layout: ".to_owned(),
+                    _ => String::new(),
+                };
+                InvalidField::new(
+                    "calibration",
+                    format!(
+                        "{origin}{e} (`\"calibration\": \"{NO_CALIBRATION}\"` runs without one)"
+                    ),
+                )
+            })?;
+        if let Some((cal, warnings)) = chosen {
+            self.use_calibration(&cal, warnings);
+        }
+        Ok(())
+    }
 }
 
 /// Validates `req` against `scene` and resolves everything a simulated run needs.
@@ -572,7 +623,17 @@ pub fn prepare_built(req: &SimulateRequest, scene: Scene, layout: Layout) -> Res
         timing: req.timing,
         limits: RunLimits::default(),
     };
-    prepare_run(&req.run, setup, layout).map_err(|mut errors| Error::from(errors.remove(0)))
+    let mut prepared =
+        prepare_run(&req.run, setup, layout).map_err(|mut errors| Error::from(errors.remove(0)))?;
+    // The command line has no store and no configured default: a calibration is used only
+    // when the request names one (a folder).
+    prepared.apply_calibration(
+        req.run.calibration.as_deref(),
+        &CalibrationConfig::default(),
+        None,
+        crate::storage::now_unix_s(),
+    )?;
+    Ok(prepared)
 }
 
 /// Checks `req` for the rig of `setup` and resolves everything the run needs; every invalid
