@@ -474,3 +474,150 @@ fn acquire_refuses_the_sim_backend_and_a_rig_a_daemon_holds() {
     assert!(!out.join("spec.json").exists(), "nothing ran");
     drop(held);
 }
+
+#[test]
+fn calibrate_on_the_emulated_config_stores_a_calibration_that_acquire_and_simulate_use() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data = dir.path().join("data");
+    let config = dir.path().join("r3dcgi.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "backend = \"emulated\"\ndata_dir = \"{}\"\n",
+            data.display()
+        ),
+    )
+    .expect("write config");
+    let grid = [
+        "--layout",
+        "cartesian",
+        "--cols",
+        "8",
+        "--rows",
+        "8",
+        "--max-radius-mm",
+        "25",
+    ];
+    let cfg = config.to_str().expect("utf-8");
+    // Without --out, the calibration goes into the config's store.
+    let mut args = vec!["calibrate", "--config", cfg, "--distance-m", "5"];
+    args.extend(grid);
+    args.extend([
+        "--pulses-per-pattern",
+        "200",
+        "--dark-frames",
+        "16",
+        "--json",
+    ]);
+    let o = r3dcgi(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let record: serde_json::Value = serde_json::from_slice(&o.stdout).expect("record JSON");
+    assert_eq!(record["rig"]["backend"], "emulated");
+    assert_eq!(record["cells"], 64);
+    let id = record["id"].as_str().expect("id").to_owned();
+    let folder = data.join("calibrations").join(&id);
+    assert!(folder.join("calibration.json").exists());
+
+    // acquire on the same config takes it as the latest calibration of the layout.
+    let out = dir.path().join("run");
+    let mut args = vec!["acquire", "--config", cfg, "--scene", "pentagram"];
+    args.extend(grid);
+    args.extend(["--out", out.to_str().expect("utf-8"), "--json"]);
+    let o = r3dcgi(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).expect("summary");
+    assert_eq!(summary["flat_field"], "measured");
+    let spec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("spec.json")).expect("spec"))
+            .expect("spec JSON");
+    assert_eq!(spec["calibration"]["id"], id.as_str());
+
+    // simulate --calibration FOLDER uses it; `none`, or another layout, do not.
+    let sim_out = dir.path().join("sim");
+    let cal = folder.to_str().expect("utf-8");
+    let mut args = vec!["simulate", "--scene", "pentagram", "--calibration", cal];
+    args.extend(grid);
+    args.extend(["--out", sim_out.to_str().expect("utf-8"), "--json"]);
+    let o = r3dcgi(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).expect("summary");
+    assert_eq!(summary["flat_field"], "measured");
+    let o = r3dcgi(&[
+        "simulate",
+        "--scene",
+        "pentagram",
+        "--calibration",
+        cal,
+        "--layout",
+        "cartesian",
+        "--cols",
+        "16",
+        "--rows",
+        "16",
+        "--out",
+        sim_out.to_str().expect("utf-8"),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("calibration") && stderr.contains("layout"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn calibrate_on_hardware_needs_the_config_and_the_rig_lock() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("cal");
+    let o = r3dcgi(&[
+        "calibrate",
+        "--backend",
+        "hardware",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--config"));
+
+    let data = dir.path().join("data");
+    let hardware = dir.path().join("hardware.toml");
+    std::fs::write(
+        &hardware,
+        format!(
+            "backend = \"hardware\"\ndata_dir = \"{}\"\n[safety]\nemission_permitted = true\n\
+             [devices.dmd]\nselector = \"usb:0451:af33\"\n[devices.pulser]\nselector = \"{}\"\n\
+             [devices.detector]\nselector = \"{}\"\n",
+            data.display(),
+            dir.path().join("no-pulser").display(),
+            dir.path().join("no-detector").display()
+        ),
+    )
+    .expect("write config");
+    let cfg = hardware.to_str().expect("utf-8");
+    // The config says hardware: --backend sim contradicts it.
+    let o = r3dcgi(&["calibrate", "--config", cfg, "--backend", "sim"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("contradicts"));
+    let o = r3dcgi(&[
+        "calibrate",
+        "--config",
+        cfg,
+        "--distance-m",
+        "4",
+        "--distance-m",
+        "6",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("one panel distance"));
+    // A daemon holds the rig: refused before anything is opened.
+    let held = r3dcgi::rig_open::lock_rig(&data, "r3dcgi serve").expect("lock");
+    let o = r3dcgi(&["calibrate", "--config", cfg]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("the rig is in use") && stderr.contains("r3dcgi serve"),
+        "{stderr}"
+    );
+    assert!(!data.join("calibrations").exists(), "nothing was stored");
+    drop(held);
+}

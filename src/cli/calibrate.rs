@@ -15,12 +15,6 @@ use super::args::{default_radius, LayoutArgs, TimingArg};
 use super::exit::usage_error;
 use clap::{Args, ValueEnum};
 use r3dcgi::calibration::procedure::{calibrate_rig, RigCalibration};
-use r3dcgi::calibration::store;
-use r3dcgi::daemon::config::{Config, Overrides, TOKEN_ENV_VAR};
-use r3dcgi::daemon::hardware::HardwareDevices;
-use r3dcgi::daemon::runs::interlock_check;
-use r3dcgi::daemon::runs_api::run_limits;
-use r3dcgi::run::{checked_pulse_energy, Backend, RunRequest};
 use r3dcgi::calibration::procedure::{
     CalibrationPlan, DEFAULT_DARK_FRAMES, DEFAULT_DISTANCE_M, DEFAULT_PULSES_PER_PATTERN,
     DEFAULT_REFLECTIVITY,
@@ -28,6 +22,12 @@ use r3dcgi::calibration::procedure::{
 use r3dcgi::calibration::simulated::{
     calibrate_simulated_with, SimulatedBackend, SimulatedCalibration,
 };
+use r3dcgi::calibration::store;
+use r3dcgi::daemon::config::{Config, Overrides, TOKEN_ENV_VAR};
+use r3dcgi::daemon::hardware::HardwareDevices;
+use r3dcgi::daemon::runs::interlock_check;
+use r3dcgi::daemon::runs_api::run_limits;
+use r3dcgi::run::{checked_pulse_energy, Backend, RunRequest};
 use r3dcgi::run::{DEFAULT_BINS, DEFAULT_BIN_WIDTH_S, DEFAULT_REPETITION_RATE_HZ};
 use r3dcgi_drivers::{BinSettings, PulserSettings, TriggerSource};
 use r3dcgi_instrument::Instrument;
@@ -162,7 +162,11 @@ pub fn run(args: CalibrateArgs) -> ExitCode {
             "--backend hardware calibrates the configured rig: give --config FILE (its [devices], [instrument], laser limits and interlock)",
         );
     }
-    let Some(out_given) = args.out.clone().map(Some).or_else(|| config.as_ref().map(|_| None))
+    let Some(out_given) = args
+        .out
+        .clone()
+        .map(Some)
+        .or_else(|| config.as_ref().map(|_| None))
     else {
         return usage_error("--out DIR is required without --config (whose store is the default)");
     };
@@ -313,11 +317,15 @@ pub fn run(args: CalibrateArgs) -> ExitCode {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e}");
-            return ExitCode::from(if matches!(e, r3dcgi::Error::Io { .. }) {
-                1
-            } else {
-                2
-            });
+            // The machine's failures (files, the rig) exit 1 as in `acquire`; bad inputs and
+            // data that allow no estimate exit 2.
+            return ExitCode::from(
+                if matches!(e, r3dcgi::Error::Io { .. } | r3dcgi::Error::Rig { .. }) {
+                    1
+                } else {
+                    2
+                },
+            );
         }
     };
     let out = match (out_given, &config) {
@@ -391,7 +399,11 @@ async fn calibrate_hardware(
             .map_err(|message| r3dcgi::Error::Rig { message })?;
         let rig_opts = RigCalibration {
             layout: opts.layout.clone(),
-            distance_m: opts.distances_m.first().copied().unwrap_or(DEFAULT_DISTANCE_M),
+            distance_m: opts
+                .distances_m
+                .first()
+                .copied()
+                .unwrap_or(DEFAULT_DISTANCE_M),
             reflectivity: opts.reflectivity,
             nominal: opts.nominal,
             plan: opts.plan.clone(),

@@ -239,9 +239,8 @@ impl CheckedCalibration {
     /// [`CALIBRATION_MAX_DEADLINE`].
     pub fn deadline(&self) -> Duration {
         let frames = (self.plan.dark_frames + self.plan.panel_patterns) as f64;
-        let exposure_s = frames
-            * f64::from(self.plan.pulser.pulses_per_trigger)
-            * self.plan.pulser.period_s;
+        let exposure_s =
+            frames * f64::from(self.plan.pulser.pulses_per_trigger) * self.plan.pulser.period_s;
         Duration::from_secs_f64(exposure_s * CALIBRATION_EXPOSURE_FACTOR)
             .clamp(CALIBRATION_MIN_DEADLINE, CALIBRATION_MAX_DEADLINE)
     }
@@ -303,7 +302,10 @@ pub fn check_request(
     if !(1..=MAX_DARK_FRAMES).contains(&request.dark_frames) {
         errors.push(field(
             "dark_frames",
-            format!("must be in 1..={MAX_DARK_FRAMES}, got {}", request.dark_frames),
+            format!(
+                "must be in 1..={MAX_DARK_FRAMES}, got {}",
+                request.dark_frames
+            ),
         ));
     }
     if let Some(s) = request.sampling_ratio {

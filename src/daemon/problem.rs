@@ -110,7 +110,9 @@ pub enum ApiError {
     #[error("the instrument is busy with a calibration; wait for it to end")]
     CalibrationInProgress,
     /// The calibration id is not a valid id.
-    #[error("`{id}` is not a calibration id (letters, digits, `-`, `_`, `.`; not starting with `.`)")]
+    #[error(
+        "`{id}` is not a calibration id (letters, digits, `-`, `_`, `.`; not starting with `.`)"
+    )]
     InvalidCalibrationId {
         /// What was given.
         id: String,
@@ -129,7 +131,9 @@ pub enum ApiError {
         message: String,
     },
     /// The calibration did not end within its deadline; it was stopped and the rig made safe.
-    #[error("the calibration did not end within {seconds} s; it was stopped and nothing was stored")]
+    #[error(
+        "the calibration did not end within {seconds} s; it was stopped and nothing was stored"
+    )]
     CalibrationTimeout {
         /// The deadline, s.
         seconds: u64,

@@ -586,8 +586,8 @@ impl PreparedRun {
         if requested == Some(NO_CALIBRATION) {
             return Ok(());
         }
-        let chosen = choose_for_run(requested, config, store, &self.layout, now_unix_s)
-            .map_err(|e| {
+        let chosen =
+            choose_for_run(requested, config, store, &self.layout, now_unix_s).map_err(|e| {
                 let origin = match (requested, &config.default) {
                     (None, Some(d)) => format!("the configured [calibration] default `{d}`: "),
                     (None, None) => "the latest calibration of this layout: ".to_owned(),

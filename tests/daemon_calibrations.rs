@@ -1,0 +1,410 @@
+//! The daemon's calibrations over a real TCP listener: `POST /v1/calibrations` on the sim
+//! backend with a true instrument unlike the nominal one, listed and fetched; a run then uses
+//! it by default (summary `flat_field: "measured"`, the reflectivity within 5 % of the truth)
+//! and not with `"calibration": "none"`; a calibration of another layout or a stale one is
+//! refused with a field error (or warned about); a calibration holding the rig refuses runs.
+
+use r3dcgi::calibration::mismatch::{four_squares, Perturbation};
+use r3dcgi::calibration::StalePolicy;
+use r3dcgi::daemon::config::{AuthConfig, Token};
+use r3dcgi::daemon::{self, AppState, Config};
+use r3dcgi_instrument::Instrument;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+const TOKEN: &str = "calibration-token-0123456789";
+const WAIT: Duration = Duration::from_secs(120);
+
+fn config(data_dir: &Path) -> Config {
+    Config {
+        data_dir: data_dir.to_path_buf(),
+        auth: AuthConfig {
+            tokens: vec![Token::new(TOKEN)],
+            open_reads: false,
+        },
+        ..Config::default()
+    }
+}
+
+struct Daemon {
+    base: String,
+    client: reqwest::Client,
+    state: AppState,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    server: Option<tokio::task::JoinHandle<Result<(), daemon::DaemonError>>>,
+}
+
+impl Daemon {
+    /// A daemon whose simulator shows the four squares (no instrument sections of its own).
+    async fn start(config: Config) -> Self {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind loopback");
+        let addr = listener.local_addr().expect("addr");
+        let state = AppState::open(config).expect("state");
+        let mut scene = four_squares();
+        scene.instrument = None;
+        state.runs().set_scene(scene).expect("scene");
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(daemon::serve_listener(
+            listener,
+            state.clone(),
+            async move {
+                let _ = stopped.await;
+            },
+        ));
+        Self {
+            base: format!("http://{addr}"),
+            client: reqwest::Client::builder()
+                .timeout(WAIT)
+                .no_proxy()
+                .build()
+                .expect("client"),
+            state,
+            stop: Some(stop),
+            server: Some(server),
+        }
+    }
+
+    async fn get(&self, path: &str) -> reqwest::Response {
+        tokio::time::timeout(
+            WAIT,
+            self.client
+                .get(format!("{}{path}", self.base))
+                .bearer_auth(TOKEN)
+                .send(),
+        )
+        .await
+        .expect("answer in time")
+        .expect("request")
+    }
+
+    async fn post(&self, path: &str, body: &Value) -> reqwest::Response {
+        tokio::time::timeout(
+            WAIT,
+            self.client
+                .post(format!("{}{path}", self.base))
+                .bearer_auth(TOKEN)
+                .json(body)
+                .send(),
+        )
+        .await
+        .expect("answer in time")
+        .expect("request")
+    }
+
+    /// Posts a run and waits for its end; returns its view.
+    async fn run(&self, body: &Value) -> Value {
+        let r = self.post("/v1/runs", body).await;
+        assert_eq!(
+            r.status(),
+            StatusCode::ACCEPTED,
+            "{}",
+            r.text().await.unwrap_or_default()
+        );
+        let id = r.json::<Value>().await.expect("JSON")["id"]
+            .as_str()
+            .expect("id")
+            .to_owned();
+        let deadline = Instant::now() + WAIT;
+        loop {
+            let v: Value = self
+                .get(&format!("/v1/runs/{id}"))
+                .await
+                .json()
+                .await
+                .expect("view");
+            if !matches!(v["state"].as_str(), Some("queued") | Some("running")) {
+                assert_eq!(v["state"], "succeeded", "{v}");
+                return v;
+            }
+            assert!(Instant::now() < deadline, "run never ended: {v}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    async fn stop(mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(h) = self.server.take() {
+            let _ = tokio::time::timeout(WAIT, h).await;
+        }
+    }
+}
+
+async fn problem(r: reqwest::Response, status: u16, kind: &str) -> Value {
+    assert_eq!(r.status().as_u16(), status);
+    assert_eq!(
+        r.headers()
+            .get("content-type")
+            .and_then(|v| v.to_str().ok()),
+        Some("application/problem+json")
+    );
+    let v: Value = r.json().await.expect("problem JSON");
+    assert_eq!(v["type"], format!("urn:r3dcgi:problem:{kind}"), "{v}");
+    v
+}
+
+fn field_message(problem: &Value, field: &str) -> String {
+    problem["errors"]
+        .as_array()
+        .expect("errors")
+        .iter()
+        .find(|e| e["field"] == field)
+        .unwrap_or_else(|| panic!("no error for `{field}`: {problem}"))["message"]
+        .as_str()
+        .expect("message")
+        .to_owned()
+}
+
+fn grid16() -> Value {
+    json!({"kind": "cartesian", "cols": 16, "rows": 16, "max_radius_mm": 40})
+}
+
+/// A run of the four squares on the 16 x 16 grid: a Hadamard pass pair (so GI inverts exactly
+/// and what errors remain are the instrument's), through `true_instrument`.
+fn run_body(true_instrument: &Instrument) -> Value {
+    json!({
+        "layout": grid16(),
+        "sampling_ratio": 2.0,
+        "patterns": "hadamard",
+        "method": "gi",
+        "pulses_per_pattern": 200,
+        "true_instrument": true_instrument.to_json(),
+    })
+}
+
+/// Mean over the targets of `|estimate / truth - 1|` on the cells a target covers wholly, read
+/// from the run folder (the reconstruction's `cells_k.npy` against `truth_cells_k.npy`).
+fn reflectivity_error(run_dir: &Path, summary: &Value) -> f64 {
+    let read = |name: String| -> Vec<f64> {
+        let a: ndarray::Array1<f64> = ndarray_npy::read_npy(run_dir.join(name)).expect("npy");
+        a.to_vec()
+    };
+    let (mut total, mut found) = (0.0, 0);
+    for s in summary["slices"].as_array().expect("slices") {
+        if s["target_distance_m"].is_null() || s["empty"] == true {
+            continue;
+        }
+        let k = s["index"].as_u64().expect("index");
+        let cells = read(format!("cells_{k}.npy"));
+        let truth = read(format!("truth_cells_{k}.npy"));
+        let peak = truth.iter().fold(0f64, |a, &v| a.max(v));
+        let inside: Vec<usize> = (0..truth.len())
+            .filter(|&c| peak > 0.0 && truth[c] >= 0.999 * peak)
+            .collect();
+        if inside.is_empty() {
+            continue;
+        }
+        let est: f64 = inside.iter().map(|&c| cells[c]).sum::<f64>();
+        let tru: f64 = inside.iter().map(|&c| truth[c]).sum::<f64>();
+        total += (est / tru - 1.0).abs();
+        found += 1;
+    }
+    assert!(found >= 3, "targets found: {found}: {summary}");
+    total / f64::from(found)
+}
+
+fn spec_of(data_dir: &Path, run: &Value) -> Value {
+    let id = run["id"].as_str().expect("id");
+    let text = std::fs::read_to_string(data_dir.join("runs").join(id).join("spec.json"))
+        .expect("spec.json");
+    serde_json::from_str(&text).expect("spec JSON")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let data = tmp.path().join("data");
+    let d = Daemon::start(config(&data)).await;
+    let truth = Perturbation::typical(&Instrument::default()).true_instrument;
+
+    // Typed body: unknown fields and wrong types are named (each of them), then the values are
+    // checked; nothing runs.
+    let r = d
+        .post(
+            "/v1/calibrations",
+            &json!({"layout": grid16(), "distance": 6, "seed": "one"}),
+        )
+        .await;
+    let p = problem(r, 422, "invalid-request").await;
+    assert!(
+        field_message(&p, "distance").contains("unknown field"),
+        "{p}"
+    );
+    assert!(field_message(&p, "seed").contains("invalid type"), "{p}");
+    let r = d
+        .post(
+            "/v1/calibrations",
+            &json!({"layout": grid16(), "reflectivity": 1.5, "distance_m": -1}),
+        )
+        .await;
+    let p = problem(r, 422, "invalid-request").await;
+    assert!(field_message(&p, "reflectivity").contains("(0, 1]"), "{p}");
+    assert!(field_message(&p, "distance_m").contains("positive"), "{p}");
+    let r = d
+        .post(
+            "/v1/calibrations",
+            &json!({"layout": grid16(), "pulses_per_pattern": 20_000}),
+        )
+        .await;
+    let p = problem(r, 422, "invalid-request").await;
+    assert!(
+        field_message(&p, "pulses_per_pattern").contains("laser.max_pulses_per_pattern"),
+        "{p}"
+    );
+    assert_eq!(
+        d.get("/v1/calibrations")
+            .await
+            .json::<Value>()
+            .await
+            .expect("list")["calibrations"],
+        json!([])
+    );
+
+    // The calibration: dark run and white panel, seen through the true instrument.
+    let r = d
+        .post(
+            "/v1/calibrations",
+            &json!({"layout": grid16(), "distance_m": 6.0, "true_instrument": truth.to_json()}),
+        )
+        .await;
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let location = r
+        .headers()
+        .get("location")
+        .and_then(|v| v.to_str().ok())
+        .expect("Location")
+        .to_owned();
+    let created: Value = r.json().await.expect("view");
+    let cal_id = created["id"].as_str().expect("id").to_owned();
+    assert_eq!(location, format!("/v1/calibrations/{cal_id}"));
+    assert_eq!(created["backend"], "sim");
+    assert_eq!(created["cells"], 256);
+    assert!(data
+        .join("calibrations")
+        .join(&cal_id)
+        .join("calibration.json")
+        .exists());
+    let list: Value = d.get("/v1/calibrations").await.json().await.expect("list");
+    assert_eq!(list["calibrations"][0]["id"], cal_id.as_str());
+    let record: Value = d.get(&location).await.json().await.expect("record");
+    assert_eq!(record["id"], cal_id.as_str());
+    assert_eq!(record["schema_version"], 1);
+    // It measured the true rig's 0.4 ns delay of time zero.
+    let t0 = record["time_zero_s"].as_f64().expect("time zero");
+    assert!((t0 - 0.4e-9).abs() < 30e-12, "{t0}");
+    problem(
+        d.get("/v1/calibrations/cal-none").await,
+        404,
+        "calibration-not-found",
+    )
+    .await;
+    problem(
+        d.get("/v1/calibrations/bad%24id").await,
+        400,
+        "invalid-calibration-id",
+    )
+    .await;
+
+    // A run of that layout names no calibration: the latest of its layout is used.
+    let measured = d.run(&run_body(&truth)).await;
+    assert_eq!(measured["summary"]["flat_field"], "measured", "{measured}");
+    let spec = spec_of(&data, &measured);
+    assert_eq!(spec["calibration"]["id"], cal_id.as_str());
+    let dir = data.join("runs").join(measured["id"].as_str().expect("id"));
+    let err_measured = reflectivity_error(&dir, &measured["summary"]);
+    assert!(
+        err_measured < 0.05,
+        "calibrated reflectivity error {err_measured}"
+    );
+
+    // "none" forces the nominal instrument: the mismatch shows.
+    let mut body = run_body(&truth);
+    body["calibration"] = json!("none");
+    let nominal = d.run(&body).await;
+    assert_eq!(nominal["summary"]["flat_field"], "nominal");
+    assert!(spec_of(&data, &nominal)["calibration"].is_null());
+    let dir = data.join("runs").join(nominal["id"].as_str().expect("id"));
+    let err_nominal = reflectivity_error(&dir, &nominal["summary"]);
+    assert!(
+        err_nominal > 0.10 && err_nominal > 3.0 * err_measured,
+        "nominal {err_nominal} vs calibrated {err_measured}"
+    );
+
+    // Another layout: named explicitly it is refused with a field error; by default the
+    // calibration of another layout is simply not taken.
+    let grid8 = json!({"kind": "cartesian", "cols": 8, "rows": 8, "max_radius_mm": 40});
+    let r = d
+        .post("/v1/runs", &json!({"layout": grid8, "calibration": cal_id}))
+        .await;
+    let p = problem(r, 422, "invalid-request").await;
+    assert!(field_message(&p, "calibration").contains("layout"), "{p}");
+    let r = d
+        .post(
+            "/v1/runs",
+            &json!({"layout": grid8, "calibration": "/no/such/folder"}),
+        )
+        .await;
+    let p = problem(r, 422, "invalid-request").await;
+    assert!(
+        field_message(&p, "calibration").contains("no calibration here"),
+        "{p}"
+    );
+    let other = d.run(&json!({"layout": grid8})).await;
+    assert_eq!(other["summary"]["flat_field"], "nominal");
+
+    // While a calibration holds the rig, runs and other calibrations are refused.
+    let held = d.state.runs().begin_calibration().await.expect("reserve");
+    problem(
+        d.post("/v1/runs", &json!({"layout": grid8})).await,
+        409,
+        "instrument-busy",
+    )
+    .await;
+    problem(
+        d.post("/v1/calibrations", &json!({"layout": grid8})).await,
+        409,
+        "instrument-busy",
+    )
+    .await;
+    drop(held);
+    d.run(&json!({"layout": grid8, "calibration": "none"}))
+        .await;
+    d.stop().await;
+
+    // Older than the configured age: refused by default ...
+    let mut stale = config(&data);
+    stale.calibration.max_age_hours = Some(1e-9);
+    let d = Daemon::start(stale.clone()).await;
+    let p = problem(
+        d.post("/v1/runs", &run_body(&truth)).await,
+        422,
+        "invalid-request",
+    )
+    .await;
+    let message = field_message(&p, "calibration");
+    assert!(
+        message.contains("old") && message.contains(&cal_id),
+        "{message}"
+    );
+    d.stop().await;
+    // ... used with a warning under on_stale = "warn" (here as the configured default).
+    stale.calibration.on_stale = StalePolicy::Warn;
+    stale.calibration.default = Some(cal_id.clone());
+    let d = Daemon::start(stale).await;
+    let warned = d.run(&run_body(&truth)).await;
+    assert_eq!(warned["summary"]["flat_field"], "measured");
+    let spec = spec_of(&data, &warned);
+    assert_eq!(spec["calibration"]["id"], cal_id.as_str());
+    assert!(
+        spec["calibration"]["warnings"][0]
+            .as_str()
+            .is_some_and(|w| w.contains("old")),
+        "{spec}"
+    );
+    d.stop().await;
+}
