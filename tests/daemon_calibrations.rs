@@ -408,3 +408,14 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     );
     d.stop().await;
 }
+
+/// deploy/r3dcgi.toml's `[calibration]` section is what the daemon reads.
+#[test]
+fn the_documented_calibration_section_parses() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/r3dcgi.toml");
+    let text = std::fs::read_to_string(path).expect("deploy/r3dcgi.toml");
+    let c = Config::from_toml_str(&text, "deploy/r3dcgi.toml").expect("parses");
+    c.validate().expect("valid");
+    assert_eq!(c.calibration.on_stale, StalePolicy::Refuse);
+    assert_eq!(c.calibration.default, None);
+}
