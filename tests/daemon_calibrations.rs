@@ -330,6 +330,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     assert!(spec_of(&data, &nominal)["calibration"].is_null());
     let dir = data.join("runs").join(nominal["id"].as_str().expect("id"));
     let err_nominal = reflectivity_error(&dir, &nominal["summary"]);
+    eprintln!("mean reflectivity error: calibrated {err_measured:.4}, nominal {err_nominal:.4}");
     assert!(
         err_nominal > 0.10 && err_nominal > 3.0 * err_measured,
         "nominal {err_nominal} vs calibrated {err_measured}"

@@ -33,7 +33,11 @@ fn selector(s: &str) -> Option<DeviceSelector> {
 /// What stands in front of the emulated rig: the pentagram, seen through the layout the run
 /// asks for (8 x 8 over 25 mm) on the daemon's default time axis.
 fn world() -> SimWorld {
-    let scene = Scene::load("pentagram").expect("built-in scene");
+    world_of(&Scene::load("pentagram").expect("built-in scene"))
+}
+
+/// `scene` in front of the emulated rig, as [`world`].
+fn world_of(scene: &Scene) -> SimWorld {
     let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
     let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
     let bins = BinSettings {
@@ -42,7 +46,7 @@ fn world() -> SimWorld {
         offset_s: 0.0,
     };
     let model = ForwardModel::new(
-        &scene,
+        scene,
         &Default::default(),
         layout.projection(),
         &hints,
@@ -204,6 +208,142 @@ async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
     let again = r3dcgi::run::reconstruct_folder(&run_dir, None, Some(&dir.path().join("again")))
         .expect("reconstruct the hardware folder");
     assert_eq!(again.backend, "hardware");
+
+    let _ = stop.send(());
+    tokio::time::timeout(WAIT, server)
+        .await
+        .expect("server stops in time")
+        .expect("server task")
+        .expect("server result");
+}
+
+/// `POST /v1/calibrations` on the hardware backend: the dark run never fires the laser, the
+/// panel run does, the calibration is stored as a hardware one (no true instrument), and the
+/// next run of that layout uses it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_calibration_on_the_hardware_backend_is_measured_through_the_real_drivers() {
+    // The operator has put a white panel at 6 m in front of the (emulated) rig.
+    let world = world_of(&Scene::white_panel(6.0, 0.99, 5000.0).expect("panel"));
+    let board = EmulatedD4100::new(EmulatorOptions {
+        world: Some(world.clone()),
+        ..EmulatorOptions::default()
+    });
+    let pulser = PulserEmulator::spawn(
+        Dialect::Bnc575 { echo: false },
+        Some(world.clone()),
+        FaultPlan::none(),
+    )
+    .expect("pulser emulator");
+    let detector = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
+        .expect("histogram-frame emulator");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let data_dir = dir.path().join("data");
+    let mut config = Config {
+        data_dir: data_dir.clone(),
+        backend: BackendChoice::Hardware,
+        auth: AuthConfig {
+            tokens: vec![Token::new(TOKEN)],
+            open_reads: false,
+        },
+        ..Config::default()
+    };
+    config.safety.emission_permitted = Some(true);
+    config.devices.dmd = selector("usb:0451:af33");
+    config.devices.pulser = selector(pulser.path());
+    config.devices.detector = selector(detector.path());
+    config.validate().expect("a valid hardware config");
+    let devices = HardwareDevices::start_with_dmd_opener(&config.devices, board.opener());
+    let state = AppState::open_with_devices(config.clone(), Some(devices)).expect("state");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind loopback");
+    let base = format!("http://{}", listener.local_addr().expect("addr"));
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve_listener(listener, state, async move {
+        let _ = stopped.await;
+    }));
+    let client = reqwest::Client::builder()
+        .timeout(WAIT)
+        .no_proxy()
+        .build()
+        .expect("client");
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let devices = get_json(&client, &base, "/v1/devices").await;
+        if devices["devices"]
+            .as_array()
+            .is_some_and(|d| d.len() == 3 && d.iter().all(|x| x["state"] == "connected"))
+        {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "devices never connected: {devices}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let layout = json!({"kind": "cartesian", "cols": 8, "rows": 8, "max_radius_mm": 25});
+
+    // A simulated rig's true instrument has no meaning on hardware.
+    let r = client
+        .post(format!("{base}/v1/calibrations"))
+        .bearer_auth(TOKEN)
+        .json(&json!({"layout": layout, "true_instrument": {}}))
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status().as_u16(), 422);
+    let p: Value = r.json().await.expect("problem");
+    assert_eq!(p["errors"][0]["field"], "true_instrument", "{p}");
+
+    let r = client
+        .post(format!("{base}/v1/calibrations"))
+        .bearer_auth(TOKEN)
+        .json(&json!({
+            "layout": layout, "distance_m": 6.0, "pulses_per_pattern": 200, "dark_frames": 16
+        }))
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), reqwest::StatusCode::CREATED);
+    let created: Value = r.json().await.expect("JSON");
+    assert_eq!(created["backend"], "hardware");
+    let cal_id = created["id"].as_str().expect("id").to_owned();
+    // The dark frames never fired the laser: one burst per panel pattern (a Hadamard pass pair
+    // of 64 cells), and the rig was left safe.
+    assert_eq!(pulser.bursts(), 128);
+    assert!(!pulser.is_armed() && board.is_parked());
+    let record = get_json(&client, &base, &format!("/v1/calibrations/{cal_id}")).await;
+    assert_eq!(record["rig"]["backend"], "hardware");
+    assert!(record["rig"]["true_instrument"].is_null());
+    assert_eq!(record["rig"]["devices"].as_array().map(Vec::len), Some(3));
+
+    // The next run of the layout uses it.
+    let r = client
+        .post(format!("{base}/v1/runs"))
+        .bearer_auth(TOKEN)
+        .json(&json!({"layout": layout}))
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), reqwest::StatusCode::ACCEPTED);
+    let id = r.json::<Value>().await.expect("JSON")["id"]
+        .as_str()
+        .expect("id")
+        .to_owned();
+    let deadline = Instant::now() + WAIT;
+    let view = loop {
+        let v = get_json(&client, &base, &format!("/v1/runs/{id}")).await;
+        if !matches!(v["state"].as_str(), Some("queued" | "running")) {
+            break v;
+        }
+        assert!(Instant::now() < deadline, "the run never ended: {v}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert_eq!(view["state"], "succeeded", "{view}");
+    assert_eq!(view["summary"]["flat_field"], "measured");
+    let spec = get_json(&client, &base, &format!("/v1/runs/{id}/spec.json")).await;
+    assert_eq!(spec["calibration"]["id"], cal_id.as_str());
 
     let _ = stop.send(());
     tokio::time::timeout(WAIT, server)
