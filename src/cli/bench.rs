@@ -1,7 +1,7 @@
 //! `r3dcgi bench`: benchmarks (figures for notes; tests never depend on speed).
 
 use super::args::TimingArg;
-use super::exit::{library_error, runtime_error, usage_error};
+use super::exit::{library_error, runtime_error, start_runtime, usage_error, Threads};
 use clap::Subcommand;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -134,12 +134,9 @@ pub fn run(command: BenchCommand) -> ExitCode {
                 Ok(d) => d,
                 Err(e) => return runtime_error(e),
             };
-            let runtime = match tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()
-            {
+            let runtime = match start_runtime(Threads::Cores) {
                 Ok(r) => r,
-                Err(e) => return runtime_error(anyhow::anyhow!("cannot start the runtime: {e}")),
+                Err(code) => return code,
             };
             let result = runtime.block_on(r3dcgi::bench::daemon_latency(&options, &scratch));
             let _ = std::fs::remove_dir_all(&scratch);
@@ -211,12 +208,9 @@ fn bench_speed_error(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} reconstructions {elapsed}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let runtime = match tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-    {
+    let runtime = match start_runtime(Threads::One) {
         Ok(r) => r,
-        Err(e) => return runtime_error(format!("cannot start the runtime: {e}")),
+        Err(code) => return code,
     };
     let progress_bar = bar.clone();
     let rows = match runtime.block_on(se::speed_error(&options, move |done, _| {
@@ -263,10 +257,7 @@ where
     F: FnOnce(Box<dyn FnMut(&str) + Send>) -> Fut,
     Fut: std::future::Future<Output = r3dcgi::Result<T>>,
 {
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| runtime_error(format!("cannot start the runtime: {e}")))?;
+    let runtime = start_runtime(Threads::One)?;
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.enable_steady_tick(std::time::Duration::from_millis(120));
     let progress = spinner.clone();
@@ -459,16 +450,9 @@ fn bench_calibration(out: PathBuf, json: bool) -> ExitCode {
         Perturbation::wide_and_noisy(&nominal),
         Perturbation::weak_laser(&nominal),
     ];
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    let runtime = match start_runtime(Threads::Two) {
         Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: cannot start the runtime: {e}");
-            return ExitCode::from(1);
-        }
+        Err(code) => return code,
     };
     let mut rows = Vec::new();
     let mut images = Vec::new();

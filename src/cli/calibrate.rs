@@ -12,7 +12,7 @@
 
 use super::acquire::CONNECT_WAIT;
 use super::args::{default_radius, LayoutArgs, TimingArg};
-use super::exit::usage_error;
+use super::exit::{start_runtime, usage_error, Threads};
 use clap::{Args, ValueEnum};
 use r3dcgi::calibration::procedure::{calibrate_rig, RigCalibration};
 use r3dcgi::calibration::procedure::{
@@ -271,16 +271,9 @@ pub fn run(args: CalibrateArgs) -> ExitCode {
         },
         created_unix_s: r3dcgi::storage::now_unix_s(),
     };
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    let runtime = match start_runtime(Threads::Two) {
         Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: cannot start the runtime: {e}");
-            return ExitCode::from(1);
-        }
+        Err(code) => return code,
     };
     let result = runtime.block_on(async {
         let control = r3dcgi::acquire::RunControl::new();

@@ -23,3 +23,33 @@ pub fn library_error(e: &r3dcgi::Error) -> ExitCode {
         2
     })
 }
+
+/// How many worker threads a command's tokio runtime gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Threads {
+    /// The calling thread only: benchmarks that time one thing, so no other task competes.
+    One,
+    /// Two workers: an acquisition's engine and the devices' tasks, without taking every core
+    /// from the reconstruction that follows.
+    Two,
+    /// One per core: the daemon and load generators.
+    Cores,
+}
+
+/// Starts the tokio runtime a command runs on; a failure (the OS refusing threads or a timer)
+/// is not the input's fault, so it prints its one line and gives exit code 1.
+pub fn start_runtime(threads: Threads) -> Result<tokio::runtime::Runtime, ExitCode> {
+    let mut builder = match threads {
+        Threads::One => tokio::runtime::Builder::new_current_thread(),
+        Threads::Two => {
+            let mut b = tokio::runtime::Builder::new_multi_thread();
+            b.worker_threads(2);
+            b
+        }
+        Threads::Cores => tokio::runtime::Builder::new_multi_thread(),
+    };
+    builder
+        .enable_all()
+        .build()
+        .map_err(|e| runtime_error(format!("cannot start the runtime: {e}")))
+}

@@ -1,7 +1,7 @@
 //! `r3dcgi serve`: the acquisition daemon.
 
 use super::args::{BackendArg, TimingArg};
-use super::exit::usage_error;
+use super::exit::{start_runtime, usage_error, Threads};
 use clap::Args;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -57,15 +57,9 @@ pub fn run(args: ServeArgs) -> ExitCode {
         Ok(c) => c,
         Err(e) => return usage_error(e),
     };
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-    {
+    let runtime = match start_runtime(Threads::Cores) {
         Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: cannot start the runtime: {e}");
-            return ExitCode::from(1);
-        }
+        Err(code) => return code,
     };
     match runtime.block_on(daemon::serve(config, daemon::shutdown_signal())) {
         Ok(()) => ExitCode::SUCCESS,

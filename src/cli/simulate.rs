@@ -5,7 +5,7 @@
 //! rig measures it.
 
 use super::args::{default_radius, BackendArg, LayoutArgs, MethodArg, PatternsArg, TimingArg};
-use super::exit::usage_error;
+use super::exit::{start_runtime, usage_error, Threads};
 use super::reconstruct::print_slices;
 use anyhow::Context;
 use clap::Args;
@@ -169,16 +169,9 @@ where
     F: FnOnce(Arc<AtomicBool>, Box<dyn FnMut(usize, usize) + Send>) -> Fut,
     Fut: Future<Output = r3dcgi::Result<Summary>>,
 {
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    let runtime = match start_runtime(Threads::Two) {
         Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: cannot start the runtime: {e}");
-            return ExitCode::from(1);
-        }
+        Err(code) => return code,
     };
     let result: anyhow::Result<Summary> = runtime.block_on(async {
         let stop = Arc::new(AtomicBool::new(false));
