@@ -7,12 +7,13 @@
 //! One function per trait, called for each backend, so a rule kept by one backend and broken
 //! by another fails here by name.
 
+mod common;
+
+use common::{default_bins as bins, software_pulses};
 use r3dcgi_drivers::conformance::{
     check_detector, check_dmd, check_pulser, check_silent, PulserChecks,
 };
-use r3dcgi_drivers::{
-    BinSettings, DeviceRole, MirrorSet, Projection, PulserSettings, SequenceKey, TriggerSource,
-};
+use r3dcgi_drivers::{DeviceRole, MirrorSet, Projection, PulserSettings, SequenceKey};
 use r3dcgi_sim::devices::PatternSequence;
 use r3dcgi_sim::emulated::{EmulatedRig, EmulatedRigOptions, PulserModel};
 use r3dcgi_sim::faults::{FaultPlan, Injection};
@@ -24,22 +25,8 @@ use std::time::Duration;
 /// is that every call returns, not how fast.
 const DEADLINE: Duration = Duration::from_secs(10);
 
-fn bins() -> BinSettings {
-    BinSettings {
-        bin_width_s: 100e-12,
-        bins: 1024,
-        offset_s: 0.0,
-    }
-}
-
 fn settings() -> PulserSettings {
-    PulserSettings {
-        period_s: 1e-4,
-        pulses_per_trigger: 4,
-        trigger: TriggerSource::Software,
-        width_s: 1e-5,
-        delay_s: 0.0,
-    }
+    software_pulses(4, 1e-5)
 }
 
 fn pulser_checks() -> PulserChecks {

@@ -5,17 +5,17 @@
 //! API view, record the configured instrument, and carry no scene, no truth and no true
 //! instrument.
 
-use r3dcgi::daemon::config::{AuthConfig, DeviceSelector, Token};
+mod common;
+
+use common::{default_bins, emulated_d4100, pentagram_world, selector};
+use r3dcgi::daemon::config::{AuthConfig, Token};
 use r3dcgi::daemon::hardware::HardwareDevices;
 use r3dcgi::daemon::{self, AppState, BackendChoice, Config};
-use r3dcgi::imaging::layout::LayoutSpec;
 use r3dcgi_drivers::pulser_serial::protocol::Dialect;
-use r3dcgi_drivers::{BinSettings, MirrorSet};
-use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
 use r3dcgi_sim::emulators::histogram_frame::HistogramFrameEmulator;
 use r3dcgi_sim::emulators::pulser::PulserEmulator;
 use r3dcgi_sim::faults::FaultPlan;
-use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
+use r3dcgi_sim::SimWorld;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
@@ -23,33 +23,10 @@ const TOKEN: &str = "hardware-e2e-token-0123456789";
 /// Longest any wait may take; connecting is sub-second and the run a few seconds.
 const WAIT: Duration = Duration::from_secs(60);
 
-fn selector(s: &str) -> Option<DeviceSelector> {
-    Some(DeviceSelector {
-        selector: s.to_owned(),
-        ..DeviceSelector::default()
-    })
-}
-
 /// What stands in front of the emulated rig: the pentagram, seen through the layout the run
 /// asks for (8 x 8 over 25 mm) on the daemon's default time axis.
 fn world() -> SimWorld {
-    let scene = Scene::load("pentagram").expect("built-in scene");
-    let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
-    let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let bins = BinSettings {
-        bin_width_s: 100e-12,
-        bins: 1024,
-        offset_s: 0.0,
-    };
-    let model = ForwardModel::new(
-        &scene,
-        &Default::default(),
-        layout.projection(),
-        &hints,
-        bins,
-    )
-    .expect("forward model");
-    SimWorld::new(model, 7, SimTiming::Fast)
+    pentagram_world(default_bins(), 7).0
 }
 
 async fn get_json(client: &reqwest::Client, base: &str, path: &str) -> Value {
@@ -66,10 +43,7 @@ async fn get_json(client: &reqwest::Client, base: &str, path: &str) -> Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
     let world = world();
-    let board = EmulatedD4100::new(EmulatorOptions {
-        world: Some(world.clone()),
-        ..EmulatorOptions::default()
-    });
+    let board = emulated_d4100(&world);
     let pulser = PulserEmulator::spawn(
         Dialect::Bnc575 { echo: false },
         Some(world.clone()),

@@ -8,32 +8,26 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-use r3dcgi::acquire::{acquire, AcquisitionPlan, RunStatus};
-use r3dcgi::daemon::config::{DeviceSelector, DevicesConfig};
+mod common;
+
+use common::{
+    bernoulli_plan, default_bins as bins, emulated_d4100, pentagram_world, selector,
+    software_pulses, wait_for_devices,
+};
+use r3dcgi::acquire::{acquire, RunStatus};
+use r3dcgi::daemon::config::DevicesConfig;
 use r3dcgi::daemon::hardware::{DeviceStatus, HardwareDevices};
-use r3dcgi::imaging::layout::{Layout, LayoutSpec};
 use r3dcgi_drivers::pulser_serial::protocol::Dialect;
-use r3dcgi_drivers::{BinSettings, ErrorKind, MirrorSet, PulserSettings, TriggerSource};
-use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
+use r3dcgi_drivers::ErrorKind;
 use r3dcgi_sim::emulators::histogram_frame::HistogramFrameEmulator;
 use r3dcgi_sim::emulators::pulser::PulserEmulator;
 use r3dcgi_sim::faults::FaultPlan;
-use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
-use tokio::time::Instant;
 
 /// How long any state change may take: backoff starts at 0.5 s, so a device that appears is
 /// picked up well within this, while a broken supervisor fails the test instead of hanging it.
 const WAIT: Duration = Duration::from_secs(10);
-const POLL: Duration = Duration::from_millis(50);
 
 const BNC: Dialect = Dialect::Bnc575 { echo: false };
-
-fn selector(s: &str) -> Option<DeviceSelector> {
-    Some(DeviceSelector {
-        selector: s.to_owned(),
-        ..Default::default()
-    })
-}
 
 fn path_str(p: &Path) -> &str {
     p.to_str().expect("utf-8 temp path")
@@ -61,52 +55,7 @@ async fn wait_for(
     what: &str,
     done: impl Fn(&[DeviceStatus]) -> bool,
 ) -> Vec<DeviceStatus> {
-    let deadline = Instant::now() + WAIT;
-    loop {
-        let status = hw.status();
-        if done(&status) {
-            return status;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "gave up waiting for {what}: {status:#?}"
-        );
-        tokio::time::sleep(POLL).await;
-    }
-}
-
-fn bins() -> BinSettings {
-    BinSettings {
-        bin_width_s: 100e-12,
-        bins: 1024,
-        offset_s: 0.0,
-    }
-}
-
-/// A small world: the pentagram scene seen through an 8 x 8 Cartesian layout.
-fn small_world(noise_seed: u64) -> (SimWorld, Layout) {
-    let scene = Scene::load("pentagram").expect("built-in scene");
-    let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
-    let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let model = ForwardModel::new(
-        &scene,
-        &Default::default(),
-        layout.projection(),
-        &hints,
-        bins(),
-    )
-    .expect("forward model");
-    (SimWorld::new(model, noise_seed, SimTiming::Fast), layout)
-}
-
-fn pulser_settings(pulses_per_trigger: u32) -> PulserSettings {
-    PulserSettings {
-        period_s: 1e-4,
-        pulses_per_trigger,
-        trigger: TriggerSource::Software,
-        width_s: 1e-8,
-        delay_s: 0.0,
-    }
+    wait_for_devices(hw, what, WAIT, done).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -167,15 +116,12 @@ async fn a_pulser_that_appears_after_start_is_picked_up() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_pulser_is_reconnected_and_gets_its_settings_back() {
-    let (world, _layout) = small_world(7);
+    let (world, _layout) = pentagram_world(bins(), 7);
     let dir = tempfile::tempdir().expect("tempdir");
     let link = dir.path().join("ttyPULSER");
     let first = PulserEmulator::spawn(BNC, None, FaultPlan::none()).expect("first emulator");
     point(&link, first.path());
-    let board = EmulatedD4100::new(EmulatorOptions {
-        world: Some(world.clone()),
-        ..EmulatorOptions::default()
-    });
+    let board = emulated_d4100(&world);
     let detector_emulator = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
         .expect("histogram-frame emulator");
     let devices = DevicesConfig {
@@ -190,7 +136,7 @@ async fn a_lost_pulser_is_reconnected_and_gets_its_settings_back() {
     .await;
     let mut rig = hw.rig().expect("a complete rig");
 
-    let settings = pulser_settings(5);
+    let settings = software_pulses(5, 1e-8);
     rig.pulser
         .configure(&settings)
         .await
@@ -303,11 +249,8 @@ async fn a_dmd_that_is_not_plugged_in_is_reported_not_fatal() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_acquisition_runs_through_the_proxies() {
     const PATTERNS: usize = 20;
-    let (world, layout) = small_world(11);
-    let board = EmulatedD4100::new(EmulatorOptions {
-        world: Some(world.clone()),
-        ..EmulatorOptions::default()
-    });
+    let (world, layout) = pentagram_world(bins(), 11);
+    let board = emulated_d4100(&world);
     let pulser =
         PulserEmulator::spawn(BNC, Some(world.clone()), FaultPlan::none()).expect("pulser");
     let detector_emulator = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
@@ -330,14 +273,7 @@ async fn an_acquisition_runs_through_the_proxies() {
         "{described:#?}"
     );
 
-    let plan = AcquisitionPlan {
-        patterns: PATTERNS,
-        seed: 5,
-        family: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
-        pulser: pulser_settings(1),
-        bins: bins(),
-        laser: r3dcgi::acquire::LaserUse::Emit,
-    };
+    let plan = bernoulli_plan(PATTERNS, 5, bins());
     let stop = Arc::new(AtomicBool::new(false));
     let outcome = acquire(&mut rig, &layout, &plan, stop.clone(), |_, _| {}).await;
     assert_eq!(outcome.status, RunStatus::Succeeded, "{:?}", outcome.error);
@@ -356,7 +292,7 @@ async fn an_acquisition_runs_through_the_proxies() {
 
     // The proxies add nothing to the measurement: the simulated rig on an identical world
     // records the same histograms.
-    let (reference, _) = small_world(11);
+    let (reference, _) = pentagram_world(bins(), 11);
     let mut sim = reference.rig();
     let expected = acquire(&mut sim, &layout, &plan, stop, |_, _| {}).await;
     assert_eq!(
@@ -377,13 +313,10 @@ async fn an_acquisition_runs_through_the_proxies() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_dmd_and_the_detector_come_back_too() {
-    let (world, _layout) = small_world(3);
+    let (world, _layout) = pentagram_world(bins(), 3);
     let dir = tempfile::tempdir().expect("tempdir");
     let link = dir.path().join("ttyHistogramFrame");
-    let board = EmulatedD4100::new(EmulatorOptions {
-        world: Some(world.clone()),
-        ..EmulatorOptions::default()
-    });
+    let board = emulated_d4100(&world);
     let pulser = PulserEmulator::spawn(BNC, None, FaultPlan::none()).expect("pulser");
     let first = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
         .expect("first histogram-frame emulator");

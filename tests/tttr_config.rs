@@ -7,19 +7,18 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-use r3dcgi::acquire::{acquire, AcquisitionPlan, RunStatus};
+mod common;
+
+use common::{bernoulli_plan, emulated_d4100, pentagram_world, wait_for_devices};
+use r3dcgi::acquire::{acquire, RunStatus};
 use r3dcgi::daemon::config::{Config, DetectorSource};
 use r3dcgi::daemon::hardware::{DeviceStatus, HardwareDevices};
-use r3dcgi::imaging::layout::LayoutSpec;
 use r3dcgi::rig_open::TTTR_MODEL;
 use r3dcgi_drivers::pulser_serial::protocol::Dialect;
 use r3dcgi_drivers::tttr::{TttrOptions, TttrSource};
-use r3dcgi_drivers::{BinSettings, BucketDetector, MirrorSet, PulserSettings, TriggerSource};
-use r3dcgi_sim::emulators::d4100::{EmulatedD4100, EmulatorOptions};
+use r3dcgi_drivers::{BinSettings, BucketDetector};
 use r3dcgi_sim::emulators::pulser::PulserEmulator;
 use r3dcgi_sim::faults::FaultPlan;
-use r3dcgi_sim::{ForwardModel, Scene, SimTiming, SimWorld};
-use tokio::time::Instant;
 
 const WAIT: Duration = Duration::from_secs(10);
 
@@ -56,6 +55,15 @@ selector = "{pulser}"
     c
 }
 
+/// What the config's `[devices.detector]` section selects.
+fn detector_source(c: Config) -> DetectorSource {
+    c.devices
+        .detector
+        .expect("detector")
+        .detector_source("devices.detector")
+        .expect("source")
+}
+
 #[test]
 fn the_tttr_keys_reach_the_driver_options() {
     let file = fixture();
@@ -66,8 +74,7 @@ fn the_tttr_keys_reach_the_driver_options() {
              channel_mask = 0x3\nread_deadline_ms = 2500\nbuffered_patterns = 64"
         ),
     );
-    let sel = c.devices.detector.expect("detector");
-    let source = sel.detector_source("devices.detector").expect("source");
+    let source = detector_source(c);
     let want = TttrOptions {
         end_marker_mask: 8,
         channels: 3,
@@ -87,12 +94,7 @@ fn the_tttr_keys_reach_the_driver_options() {
         "/dev/ttyUSB0",
         "selector = \"tttr:tcp://10.0.0.2:6000\"\nmarker_mask = 4",
     );
-    let source = c
-        .devices
-        .detector
-        .expect("detector")
-        .detector_source("devices.detector")
-        .expect("source");
+    let source = detector_source(c);
     assert_eq!(
         source,
         DetectorSource::Tttr {
@@ -166,18 +168,10 @@ fn bad_tttr_keys_are_refused_naming_the_key() {
 }
 
 async fn wait_connected(hw: &HardwareDevices) -> Vec<DeviceStatus> {
-    let deadline = Instant::now() + WAIT;
-    loop {
-        let status = hw.status();
-        if status.iter().all(|d| d.state == "connected") {
-            return status;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "rig did not connect: {status:#?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    wait_for_devices(hw, "the rig to connect", WAIT, |status| {
+        status.iter().all(|d| d.state == "connected")
+    })
+    .await
 }
 
 /// The hardware backend opens the configured TTTR file as its detector, and a run through the
@@ -186,22 +180,8 @@ async fn wait_connected(hw: &HardwareDevices) -> Vec<DeviceStatus> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_hardware_backend_measures_through_a_configured_tttr_file() {
     const PATTERNS: usize = 20;
-    let scene = Scene::load("pentagram").expect("scene");
-    let layout = LayoutSpec::cartesian(8, 8, 25.0).build().expect("layout");
-    let hints: Vec<MirrorSet> = layout.cells().iter().map(|c| c.mirrors.clone()).collect();
-    let model = ForwardModel::new(
-        &scene,
-        &Default::default(),
-        layout.projection(),
-        &hints,
-        bins(),
-    )
-    .expect("model");
-    let world = SimWorld::new(model, 3, SimTiming::Fast);
-    let board = EmulatedD4100::new(EmulatorOptions {
-        world: Some(world.clone()),
-        ..EmulatorOptions::default()
-    });
+    let (world, layout) = pentagram_world(bins(), 3);
+    let board = emulated_d4100(&world);
     let pulser = PulserEmulator::spawn(
         Dialect::Bnc575 { echo: false },
         Some(world.clone()),
@@ -226,20 +206,7 @@ async fn the_hardware_backend_measures_through_a_configured_tttr_file() {
     let described = rig.detector.describe();
     assert_eq!(described.backend, "tttr", "{described:?}");
 
-    let plan = AcquisitionPlan {
-        patterns: PATTERNS,
-        seed: 2,
-        family: r3dcgi::imaging::patterns::PatternFamily::Bernoulli,
-        pulser: PulserSettings {
-            period_s: 1e-4,
-            pulses_per_trigger: 1,
-            trigger: TriggerSource::Software,
-            width_s: 1e-8,
-            delay_s: 0.0,
-        },
-        bins: bins(),
-        laser: r3dcgi::acquire::LaserUse::Emit,
-    };
+    let plan = bernoulli_plan(PATTERNS, 2, bins());
     let stop = Arc::new(AtomicBool::new(false));
     let outcome = acquire(&mut rig, &layout, &plan, stop, |_, _| {}).await;
     assert_eq!(outcome.status, RunStatus::Succeeded, "{:?}", outcome.error);
@@ -290,12 +257,7 @@ fn the_documented_tttr_example_is_valid() {
     assert!(section.contains("read_deadline_ms"), "{section}");
     let c = Config::from_toml_str(&section, "deploy/r3dcgi.toml").expect("parses");
     c.validate().expect("valid");
-    let source = c
-        .devices
-        .detector
-        .expect("detector")
-        .detector_source("devices.detector")
-        .expect("source");
+    let source = detector_source(c);
     assert!(
         matches!(&source, DetectorSource::Tttr { source, options }
             if source == "tcp://10.0.0.2:6000" && options.end_marker_mask == 2),

@@ -113,58 +113,111 @@ fn refused<T, E: std::fmt::Display>(
     }
 }
 
+/// One rule being checked on one device: whom a failure names, and how long each call may take.
+#[derive(Debug, Clone, Copy)]
+struct Rule {
+    device: DeviceRole,
+    name: &'static str,
+    deadline: Duration,
+}
+
+impl Rule {
+    fn new(device: DeviceRole, name: &'static str, deadline: Duration) -> Self {
+        Self {
+            device,
+            name,
+            deadline,
+        }
+    }
+
+    fn broken(&self, detail: impl Into<String>) -> Violation {
+        violation(self.device, self.name, detail)
+    }
+
+    /// `call` (named `operation` if it hangs, `what` if it fails) must succeed in time.
+    async fn succeeds<T, E: std::fmt::Display>(
+        &self,
+        operation: &str,
+        what: &str,
+        call: impl Future<Output = Result<T, E>>,
+    ) -> Result<T, Violation> {
+        let r = within(self.device, self.name, operation, self.deadline, call).await?;
+        ok(self.device, self.name, what, r)
+    }
+
+    /// `call` (named `operation` if it hangs, `what` otherwise) must be refused in time, with
+    /// the kind `want`.
+    async fn refuses<T, E: std::fmt::Display>(
+        &self,
+        operation: &str,
+        what: &str,
+        call: impl Future<Output = Result<T, E>>,
+        kind_of: impl Fn(&E) -> ErrorKind,
+        want: ErrorKind,
+    ) -> Result<(), Violation> {
+        let r = within(self.device, self.name, operation, self.deadline, call).await?;
+        refused(self.device, self.name, what, r, kind_of, want)
+    }
+}
+
+/// The device must describe itself in the role it is checked in.
+fn describe_role(device: DeviceRole, described: DeviceRole) -> Result<&'static str, Violation> {
+    let rule = "describe-role";
+    if described != device {
+        return Err(violation(
+            device,
+            rule,
+            format!("describes itself as {described}"),
+        ));
+    }
+    Ok(rule)
+}
+
 /// Checks a freshly opened DMD: nothing can be shown before a load (unless it holds a pattern
 /// sequence, which a park rewinds and a show then plays), loading, showing and parking work
 /// within `deadline` each, and parking twice is fine.
 pub async fn check_dmd(dmd: &mut dyn Dmd, deadline: Duration) -> Result<Passed, Violation> {
     const ROLE: DeviceRole = DeviceRole::Dmd;
     let kind = |e: &DmdError| e.kind();
-    let mut passed = Passed::new();
-    let info = dmd.describe();
-    if info.role != ROLE {
-        return Err(violation(
-            ROLE,
-            "describe-role",
-            format!("describes itself as {}", info.role),
-        ));
-    }
-    passed.push("describe-role");
+    let mut passed = vec![describe_role(ROLE, dmd.describe().role)?];
 
-    let rule = "show-before-load";
-    let shown = within(ROLE, rule, "show_loaded", deadline, dmd.show_loaded()).await?;
+    let rule = Rule::new(ROLE, "show-before-load", deadline);
+    let shown = within(ROLE, rule.name, "show_loaded", deadline, dmd.show_loaded()).await?;
     if dmd.pattern_sequence().is_some() {
         // The capability's promise: a show without any upload plays the stored sequence.
-        ok(ROLE, rule, "show_loaded of the stored sequence", shown)?;
+        ok(ROLE, rule.name, "show_loaded of the stored sequence", shown)?;
     } else {
         refused(
             ROLE,
-            rule,
+            rule.name,
             "show_loaded before any load_frame",
             shown,
             kind,
             ErrorKind::State,
         )?;
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
-    let rule = "park-idempotent";
+    let rule = Rule::new(ROLE, "park-idempotent", deadline);
     for n in ["first park", "second park"] {
-        let r = within(ROLE, rule, n, deadline, dmd.park()).await?;
-        ok(ROLE, rule, n, r)?;
+        rule.succeeds(n, n, dmd.park()).await?;
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
-    let rule = "load-show-park";
+    let rule = Rule::new(ROLE, "load-show-park", deadline);
     let frame = DmdFrame::dark();
-    let r = within(ROLE, rule, "load_frame", deadline, dmd.load_frame(&frame)).await?;
-    ok(ROLE, rule, "load_frame", r)?;
-    let r = within(ROLE, rule, "show_loaded", deadline, dmd.show_loaded()).await?;
-    ok(ROLE, rule, "show_loaded after load_frame", r)?;
-    let r = within(ROLE, rule, "park", deadline, dmd.park()).await?;
-    ok(ROLE, rule, "park after show", r)?;
-    let r = within(ROLE, rule, "park", deadline, dmd.park()).await?;
-    ok(ROLE, rule, "second park after show", r)?;
-    passed.push(rule);
+    rule.succeeds("load_frame", "load_frame", dmd.load_frame(&frame))
+        .await?;
+    rule.succeeds(
+        "show_loaded",
+        "show_loaded after load_frame",
+        dmd.show_loaded(),
+    )
+    .await?;
+    rule.succeeds("park", "park after show", dmd.park()).await?;
+    rule.succeeds("park", "second park after show", dmd.park())
+        .await?;
+    passed.push(rule.name);
     Ok(passed)
 }
 
@@ -190,83 +243,82 @@ pub async fn check_pulser(
     const ROLE: DeviceRole = DeviceRole::Pulser;
     let kind = |e: &PulserError| e.kind();
     let d = checks.deadline;
-    let mut passed = Passed::new();
-    let info = pulser.describe();
-    if info.role != ROLE {
-        return Err(violation(
-            ROLE,
-            "describe-role",
-            format!("describes itself as {}", info.role),
-        ));
-    }
-    passed.push("describe-role");
+    let mut passed = vec![describe_role(ROLE, pulser.describe().role)?];
 
-    let rule = "disarm-idempotent";
+    let rule = Rule::new(ROLE, "disarm-idempotent", d);
     for n in ["first disarm", "second disarm"] {
-        let r = within(ROLE, rule, n, d, pulser.disarm()).await?;
-        ok(ROLE, rule, n, r)?;
+        rule.succeeds(n, n, pulser.disarm()).await?;
     }
     if pulser.is_armed() {
-        return Err(violation(ROLE, rule, "still armed after two disarms"));
+        return Err(rule.broken("still armed after two disarms"));
     }
-    let status = within(ROLE, rule, "emission_status", d, pulser.emission_status()).await?;
-    let status = ok(ROLE, rule, "emission_status", status)?;
+    let status = rule
+        .succeeds(
+            "emission_status",
+            "emission_status",
+            pulser.emission_status(),
+        )
+        .await?;
     if status.can_emit {
-        return Err(violation(
-            ROLE,
-            rule,
-            format!("reports it can emit after disarm: {}", status.reason),
-        ));
+        return Err(rule.broken(format!(
+            "reports it can emit after disarm: {}",
+            status.reason
+        )));
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
-    let rule = "fire-before-arm";
-    let r = within(ROLE, rule, "fire", d, pulser.fire()).await?;
-    refused(ROLE, rule, "fire while disarmed", r, kind, ErrorKind::State)?;
-    passed.push(rule);
+    let rule = Rule::new(ROLE, "fire-before-arm", d);
+    rule.refuses(
+        "fire",
+        "fire while disarmed",
+        pulser.fire(),
+        kind,
+        ErrorKind::State,
+    )
+    .await?;
+    passed.push(rule.name);
 
     if checks.allow_emission {
         // Refused by the driver before anything is sent; only checked where a driver bug
         // could not put light on a target.
-        let rule = "arm-before-configure";
-        let r = within(ROLE, rule, "arm", d, pulser.arm()).await?;
-        let refusal = refused(
-            ROLE,
-            rule,
-            "arm before configure",
-            r,
-            kind,
-            ErrorKind::InvalidSetting,
-        );
+        let rule = Rule::new(ROLE, "arm-before-configure", d);
+        let refusal = rule
+            .refuses(
+                "arm",
+                "arm before configure",
+                pulser.arm(),
+                kind,
+                ErrorKind::InvalidSetting,
+            )
+            .await;
         if refusal.is_err() {
             let _ = tokio::time::timeout(d, pulser.disarm()).await;
         }
         refusal?;
-        passed.push(rule);
+        passed.push(rule.name);
     }
 
-    let rule = "invalid-setting";
+    let rule = Rule::new(ROLE, "invalid-setting", d);
     let bad = PulserSettings {
         pulses_per_trigger: 0,
         ..checks.settings
     };
-    let r = within(ROLE, rule, "configure", d, pulser.configure(&bad)).await?;
-    refused(
-        ROLE,
-        rule,
+    rule.refuses(
+        "configure",
         "configure with 0 pulses per trigger",
-        r,
+        pulser.configure(&bad),
         kind,
         ErrorKind::InvalidSetting,
-    )?;
-    passed.push(rule);
+    )
+    .await?;
+    passed.push(rule.name);
 
-    let rule = "configure-idempotent";
+    let rule = Rule::new(ROLE, "configure-idempotent", d);
     for n in ["first configure", "second configure"] {
-        let r = within(ROLE, rule, n, d, pulser.configure(&checks.settings)).await?;
-        ok(ROLE, rule, n, r)?;
+        rule.succeeds(n, n, pulser.configure(&checks.settings))
+            .await?;
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
     if checks.allow_emission {
         let rule = "arm-fire-disarm";
@@ -284,38 +336,33 @@ async fn arm_fire_disarm(
     checks: &PulserChecks,
     kind: impl Fn(&PulserError) -> ErrorKind + Copy,
 ) -> Result<(), Violation> {
-    const ROLE: DeviceRole = DeviceRole::Pulser;
-    let rule = "arm-fire-disarm";
-    let d = checks.deadline;
-    let r = within(ROLE, rule, "arm", d, pulser.arm()).await?;
-    ok(ROLE, rule, "arm after configure", r)?;
+    let rule = Rule::new(DeviceRole::Pulser, "arm-fire-disarm", checks.deadline);
+    rule.succeeds("arm", "arm after configure", pulser.arm())
+        .await?;
     if !pulser.is_armed() {
-        return Err(violation(ROLE, rule, "not armed after arm"));
+        return Err(rule.broken("not armed after arm"));
     }
-    let r = within(
-        ROLE,
-        rule,
+    rule.refuses(
         "configure",
-        d,
-        pulser.configure(&checks.settings),
-    )
-    .await?;
-    refused(
-        ROLE,
-        rule,
         "configure while armed",
-        r,
+        pulser.configure(&checks.settings),
         kind,
         ErrorKind::InvalidSetting,
-    )?;
-    let r = within(ROLE, rule, "fire", d, pulser.fire()).await?;
-    ok(ROLE, rule, "fire while armed", r)?;
+    )
+    .await?;
+    rule.succeeds("fire", "fire while armed", pulser.fire())
+        .await?;
     for n in ["disarm after fire", "second disarm after fire"] {
-        let r = within(ROLE, rule, n, d, pulser.disarm()).await?;
-        ok(ROLE, rule, n, r)?;
+        rule.succeeds(n, n, pulser.disarm()).await?;
     }
-    let r = within(ROLE, rule, "fire", d, pulser.fire()).await?;
-    refused(ROLE, rule, "fire after disarm", r, kind, ErrorKind::State)
+    rule.refuses(
+        "fire",
+        "fire after disarm",
+        pulser.fire(),
+        kind,
+        ErrorKind::State,
+    )
+    .await
 }
 
 /// Checks a freshly opened detector on the time axis `bins` (one it accepts): an axis out of
@@ -330,84 +377,80 @@ pub async fn check_detector(
     const ROLE: DeviceRole = DeviceRole::Detector;
     let kind = |e: &DetectorError| e.kind();
     let d = deadline;
-    let mut passed = Passed::new();
-    let info = detector.describe();
-    if info.role != ROLE {
-        return Err(violation(
-            ROLE,
-            "describe-role",
-            format!("describes itself as {}", info.role),
-        ));
-    }
-    passed.push("describe-role");
+    let mut passed = vec![describe_role(ROLE, detector.describe().role)?];
 
-    let rule = "invalid-setting";
+    let rule = Rule::new(ROLE, "invalid-setting", d);
     let bad = BinSettings { bins: 0, ..*bins };
-    let r = within(ROLE, rule, "configure", d, detector.configure(&bad)).await?;
-    refused(
-        ROLE,
-        rule,
+    rule.refuses(
+        "configure",
         "configure with 0 bins",
-        r,
+        detector.configure(&bad),
         kind,
         ErrorKind::InvalidSetting,
-    )?;
-    passed.push(rule);
+    )
+    .await?;
+    passed.push(rule.name);
 
-    let rule = "configure-idempotent";
+    let rule = Rule::new(ROLE, "configure-idempotent", d);
     for n in ["first configure", "second configure"] {
-        let r = within(ROLE, rule, n, d, detector.configure(bins)).await?;
-        ok(ROLE, rule, n, r)?;
+        rule.succeeds(n, n, detector.configure(bins)).await?;
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
-    let rule = "read-before-begin";
-    let r = within(ROLE, rule, "end_pattern", d, detector.end_pattern(0)).await?;
-    refused(
-        ROLE,
-        rule,
+    let rule = Rule::new(ROLE, "read-before-begin", d);
+    rule.refuses(
+        "end_pattern",
         "end_pattern(0) before begin_pattern",
-        r,
+        detector.end_pattern(0),
         kind,
         ErrorKind::State,
-    )?;
-    passed.push(rule);
+    )
+    .await?;
+    passed.push(rule.name);
 
-    let rule = "begin-end";
-    let r = within(ROLE, rule, "begin_pattern", d, detector.begin_pattern(0)).await?;
-    ok(ROLE, rule, "begin_pattern(0)", r)?;
-    let r = within(ROLE, rule, "end_pattern", d, detector.end_pattern(0)).await?;
-    let h = ok(ROLE, rule, "end_pattern(0)", r)?;
+    let rule = Rule::new(ROLE, "begin-end", d);
+    rule.succeeds(
+        "begin_pattern",
+        "begin_pattern(0)",
+        detector.begin_pattern(0),
+    )
+    .await?;
+    let h = rule
+        .succeeds("end_pattern", "end_pattern(0)", detector.end_pattern(0))
+        .await?;
     if h.pattern != 0 || h.counts.len() != bins.bins as usize {
-        return Err(violation(
-            ROLE,
-            rule,
-            format!(
-                "histogram of pattern {} with {} bins; expected pattern 0 with {}",
-                h.pattern,
-                h.counts.len(),
-                bins.bins
-            ),
-        ));
+        return Err(rule.broken(format!(
+            "histogram of pattern {} with {} bins; expected pattern 0 with {}",
+            h.pattern,
+            h.counts.len(),
+            bins.bins
+        )));
     }
-    passed.push(rule);
+    passed.push(rule.name);
 
-    let rule = "read-other-pattern";
-    let r = within(ROLE, rule, "begin_pattern", d, detector.begin_pattern(1)).await?;
-    ok(ROLE, rule, "begin_pattern(1)", r)?;
-    let r = within(ROLE, rule, "end_pattern", d, detector.end_pattern(2)).await?;
-    refused(
-        ROLE,
-        rule,
+    let rule = Rule::new(ROLE, "read-other-pattern", d);
+    rule.succeeds(
+        "begin_pattern",
+        "begin_pattern(1)",
+        detector.begin_pattern(1),
+    )
+    .await?;
+    rule.refuses(
+        "end_pattern",
         "end_pattern(2) while acquiring pattern 1",
-        r,
+        detector.end_pattern(2),
         kind,
         ErrorKind::State,
-    )?;
+    )
+    .await?;
     // The refusal changed nothing: pattern 1 is still there to read.
-    let r = within(ROLE, rule, "end_pattern", d, detector.end_pattern(1)).await?;
-    ok(ROLE, rule, "end_pattern(1) after the refusal", r)?;
-    passed.push(rule);
+    rule.succeeds(
+        "end_pattern",
+        "end_pattern(1) after the refusal",
+        detector.end_pattern(1),
+    )
+    .await?;
+    passed.push(rule.name);
     Ok(passed)
 }
 
@@ -420,16 +463,15 @@ pub async fn check_silent<T, E: std::fmt::Display>(
     call: impl Future<Output = Result<T, E>>,
     kind_of: impl Fn(&E) -> ErrorKind,
 ) -> Result<(), Violation> {
-    let rule = "silent-device-times-out";
-    let r = within(device, rule, operation, deadline, call).await?;
-    refused(
-        device,
-        rule,
-        &format!("{operation} on a device that does not answer"),
-        r,
-        kind_of,
-        ErrorKind::Timeout,
-    )
+    Rule::new(device, "silent-device-times-out", deadline)
+        .refuses(
+            operation,
+            &format!("{operation} on a device that does not answer"),
+            call,
+            kind_of,
+            ErrorKind::Timeout,
+        )
+        .await
 }
 
 #[cfg(test)]

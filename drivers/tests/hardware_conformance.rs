@@ -17,72 +17,32 @@
 //! own interlock open or its output blocked.
 #![cfg(feature = "hardware-tests")]
 
+mod common;
+
+use common::{bin_settings, connect_histogram_frame, connect_pulser, open_d4100, pulser_settings};
 use r3dcgi_drivers::conformance::{check_detector, check_dmd, check_pulser, PulserChecks};
-use r3dcgi_drivers::d4100::{D4100Options, D4100};
-use r3dcgi_drivers::histogram_frame::HistogramFrameDetector;
-use r3dcgi_drivers::pulser_serial::{default_baud, protocol::Dialect, SerialPulser};
-use r3dcgi_drivers::serial::SerialSelector;
-use r3dcgi_drivers::{BinSettings, PulserSettings, TriggerSource};
 use std::time::Duration;
 
 /// Deadline of every call: the slowest real step (a D4100 frame upload on a loaded host, a
 /// DG645 round trip at 9600 baud) is far inside it.
 const DEADLINE: Duration = Duration::from_secs(10);
 
-fn var(name: &str) -> Option<String> {
-    match std::env::var(name) {
-        Ok(v) if !v.is_empty() => Some(v),
-        _ => {
-            eprintln!("skipped: {name} is not set");
-            None
-        }
-    }
-}
-
 #[tokio::test]
 async fn the_d4100_conforms() {
-    if var("R3DCGI_TEST_D4100").is_none() {
+    let Some(mut dmd) = open_d4100().await else {
         return;
-    }
-    let options = D4100Options {
-        fx2_firmware: std::env::var("R3DCGI_TEST_FX2_FIRMWARE")
-            .ok()
-            .map(Into::into),
-        ..D4100Options::default()
     };
-    let mut dmd = D4100::open_usb(std::env::var("R3DCGI_TEST_D4100_SERIAL").ok(), options)
-        .await
-        .expect("open the D4100");
     let passed = check_dmd(&mut dmd, DEADLINE).await.expect("conforms");
     eprintln!("D4100 passed {passed:?}");
 }
 
 #[tokio::test]
 async fn the_pulser_conforms() {
-    let Some(sel) = var("R3DCGI_TEST_PULSER") else {
+    let Some((mut p, dialect)) = connect_pulser().await else {
         return;
     };
-    let dialect = match std::env::var("R3DCGI_TEST_PULSER_DIALECT").as_deref() {
-        Ok("dg645") => Dialect::Dg645,
-        _ => Dialect::Bnc575 { echo: false },
-    };
-    let selector: SerialSelector = sel.parse().expect("selector");
-    let mut p = SerialPulser::connect(
-        &selector,
-        dialect,
-        default_baud(dialect),
-        Duration::from_millis(500),
-    )
-    .await
-    .expect("connect");
     let checks = PulserChecks {
-        settings: PulserSettings {
-            period_s: 1e-4,
-            pulses_per_trigger: 10,
-            trigger: TriggerSource::Software,
-            width_s: 1e-6,
-            delay_s: 0.0,
-        },
+        settings: pulser_settings(),
         allow_emission: std::env::var("R3DCGI_TEST_ALLOW_EMISSION").as_deref() == Ok("1"),
         deadline: DEADLINE,
     };
@@ -92,27 +52,10 @@ async fn the_pulser_conforms() {
 
 #[tokio::test]
 async fn the_histogram_frame_detector_conforms() {
-    let set = |name: &str| std::env::var(name).ok().filter(|v| !v.is_empty());
-    let Some(sel) = set("R3DCGI_TEST_HISTOGRAM_FRAME")
-        .or_else(|| set("R3DCGI_TEST_TBD"))
-        .or_else(|| var("R3DCGI_TEST_HISTOGRAM_FRAME"))
-    else {
+    let Some(mut d) = connect_histogram_frame().await else {
         return;
     };
-    let selector: SerialSelector = sel.parse().expect("selector");
-    let mut d = HistogramFrameDetector::connect(
-        &selector,
-        r3dcgi_drivers::histogram_frame::DEFAULT_BAUD,
-        Duration::from_secs(1),
-    )
-    .await
-    .expect("connect");
-    let bins = BinSettings {
-        bin_width_s: 100e-12,
-        bins: 1024,
-        offset_s: 0.0,
-    };
-    let passed = check_detector(&mut d, &bins, DEADLINE)
+    let passed = check_detector(&mut d, &bin_settings(), DEADLINE)
         .await
         .expect("conforms");
     eprintln!("histogram-frame detector passed {passed:?}");

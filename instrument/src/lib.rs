@@ -10,10 +10,12 @@
 //! [`Instrument::default`]), and unknown keys or bad values are errors that name the field by
 //! its dotted path.
 
+pub mod json;
 pub mod optics;
 
 use std::path::Path;
 
+use json::{check_keys, join, short, type_name, wrong_type, FieldError};
 use serde_json::{json, Map, Value};
 
 pub use optics::{
@@ -59,6 +61,15 @@ pub enum InstrumentError {
         /// The operating system's reason.
         message: String,
     },
+}
+
+impl FieldError for InstrumentError {
+    fn unknown_field(field: String) -> Self {
+        InstrumentError::UnknownField { field }
+    }
+    fn invalid_value(field: String, message: String) -> Self {
+        InstrumentError::InvalidValue { field, message }
+    }
 }
 
 impl InstrumentError {
@@ -396,15 +407,6 @@ impl Range {
     }
 }
 
-/// Limits such as 1e-7 or 1e12 read better in exponent form than as long digit strings.
-fn short(v: f64) -> String {
-    if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
-        v.to_string()
-    } else {
-        format!("{v:e}")
-    }
-}
-
 const PULSE_ENERGY_J: Range = Range::positive(1.0, "J");
 const WAVELENGTH_M: Range = Range::closed(1e-7, 1e-4, "m");
 const PULSE_SIGMA_S: Range = Range::positive(1e-6, "s");
@@ -415,45 +417,6 @@ const RATE_HZ: Range = Range::closed(0.0, 1e12, "Hz");
 const JITTER_PS: Range = Range::closed(0.0, 1e6, "ps");
 /// One millisecond either way: far beyond any cable or trigger delay, short of nonsense.
 const TIME_OFFSET_NS: Range = Range::closed(-1e6, 1e6, "ns");
-
-fn join(path: &str, key: &str) -> String {
-    if path.is_empty() {
-        key.to_string()
-    } else {
-        format!("{path}.{key}")
-    }
-}
-
-fn type_name(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    }
-}
-
-fn wrong_type(field: &str, expected: &str, found: &Value) -> InstrumentError {
-    InstrumentError::InvalidValue {
-        field: field.to_string(),
-        message: format!("expected {expected}, found {}", type_name(found)),
-    }
-}
-
-fn check_keys(
-    map: &Map<String, Value>,
-    path: &str,
-    allowed: &[&str],
-) -> Result<(), InstrumentError> {
-    match map.keys().find(|k| !allowed.contains(&k.as_str())) {
-        Some(key) => Err(InstrumentError::UnknownField {
-            field: join(path, key),
-        }),
-        None => Ok(()),
-    }
-}
 
 fn number_in(v: &Value, field: &str, range: Range) -> Result<f64, InstrumentError> {
     let Some(x) = v.as_f64() else {

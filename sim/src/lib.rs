@@ -16,6 +16,9 @@ pub mod physics;
 pub mod scene;
 pub mod truth;
 
+#[cfg(test)]
+mod test_support;
+
 pub use devices::{SimTiming, SimWorld};
 pub use physics::ForwardModel;
 pub use r3dcgi_instrument::Instrument;

@@ -567,16 +567,7 @@ mod tests {
 #[cfg(test)]
 mod cost_tests {
     use super::*;
-
-    fn block(r0: u16, c0: u16, n: u16) -> MirrorSet {
-        let mut s = MirrorSet::new();
-        for r in r0..r0 + n {
-            for c in c0..c0 + n {
-                s.push_mirror(r, c);
-            }
-        }
-        s
-    }
+    use crate::test_support::block;
 
     #[test]
     fn the_model_keeps_only_what_the_scene_needs() {

@@ -11,6 +11,7 @@
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
+use r3dcgi_instrument::json::{check_keys, join, short, type_name, wrong_type, FieldError};
 use serde_json::{json, Map, Value};
 
 pub use r3dcgi_instrument::{Detector, Instrument, InstrumentError, Laser, Receiver};
@@ -103,6 +104,15 @@ impl SceneError {
             SceneError::Io { .. } => "io",
             SceneError::UnknownBuiltin { .. } => "unknown-builtin",
         }
+    }
+}
+
+impl FieldError for SceneError {
+    fn unknown_field(field: String) -> Self {
+        SceneError::UnknownField { field }
+    }
+    fn invalid_value(field: String, message: String) -> Self {
+        SceneError::InvalidValue { field, message }
     }
 }
 
@@ -546,7 +556,7 @@ impl Scene {
         };
         let mut allowed = vec!["targets"];
         allowed.extend(r3dcgi_instrument::TOP_LEVEL_KEYS);
-        check_keys(&root, "", &allowed)?;
+        check_keys::<SceneError>(&root, "", &allowed)?;
         let list = match root.get("targets") {
             None => return Err(missing("targets")),
             Some(Value::Array(list)) => list,
@@ -813,57 +823,12 @@ impl Bounds {
     }
 }
 
-/// Limits such as 1e-7 or 1e12 read better in exponent form than as long digit strings.
-fn short(v: f64) -> String {
-    if v == 0.0 || (1e-3..1e6).contains(&v.abs()) {
-        v.to_string()
-    } else {
-        format!("{v:e}")
-    }
-}
-
 /// Range shared by every length of a shape.
 const SIZE: Bounds = Bounds::OpenLow(0.0, 10_000.0);
-
-fn join(path: &str, key: &str) -> String {
-    if path.is_empty() {
-        key.to_string()
-    } else {
-        format!("{path}.{key}")
-    }
-}
 
 fn missing(field: &str) -> SceneError {
     SceneError::MissingField {
         field: field.to_string(),
-    }
-}
-
-fn type_name(v: &Value) -> &'static str {
-    match v {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
-    }
-}
-
-fn wrong_type(field: &str, expected: &str, found: &Value) -> SceneError {
-    SceneError::InvalidValue {
-        field: field.to_string(),
-        message: format!("expected {expected}, found {}", type_name(found)),
-    }
-}
-
-/// Rejects any key outside `allowed`, naming it by its full dotted path.
-fn check_keys(map: &Map<String, Value>, path: &str, allowed: &[&str]) -> Result<(), SceneError> {
-    match map.keys().find(|k| !allowed.contains(&k.as_str())) {
-        Some(key) => Err(SceneError::UnknownField {
-            field: join(path, key),
-        }),
-        None => Ok(()),
     }
 }
 
@@ -879,7 +844,7 @@ impl<'a> Fields<'a> {
         let Value::Object(map) = value else {
             return Err(wrong_type(path, "an object", value));
         };
-        check_keys(map, path, allowed)?;
+        check_keys::<SceneError>(map, path, allowed)?;
         Ok(Fields { map, path })
     }
 

@@ -86,16 +86,7 @@ pub fn truth_image(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn block(r0: u16, c0: u16, n: u16) -> MirrorSet {
-        let mut s = MirrorSet::new();
-        for r in r0..r0 + n {
-            for c in c0..c0 + n {
-                s.push_mirror(r, c);
-            }
-        }
-        s
-    }
+    use crate::test_support::block;
 
     #[test]
     fn slices_match_the_nearest_target_within_tolerance() {
