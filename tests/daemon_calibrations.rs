@@ -118,6 +118,12 @@ impl Daemon {
                 .expect("view");
             if !matches!(v["state"].as_str(), Some("queued") | Some("running")) {
                 assert_eq!(v["state"], "succeeded", "{v}");
+                // A run reads as ended just before its task lets go of the rig (the window
+                // issue 14 names); the next step of a test wants the rig free, so wait for it.
+                while self.state.runs().active_id().is_some() {
+                    assert!(Instant::now() < deadline, "the rig never came free: {v}");
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
                 return v;
             }
             assert!(Instant::now() < deadline, "run never ended: {v}");

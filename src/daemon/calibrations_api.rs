@@ -12,7 +12,7 @@
 //! it ends, makes the rig safe and stores its folder as if the client had waited.
 
 use super::config::Config;
-use super::problem::{ApiError, FieldError, Problem};
+use super::problem::{json_object_body, ApiError, FieldError, Problem};
 use super::runs::{interlock_check, StartError};
 use super::runs_api::run_limits;
 use super::AppState;
@@ -28,7 +28,6 @@ use crate::calibration::store::{self, CalibrationListing};
 use crate::calibration::{Calibration, CalibrationError};
 use crate::imaging::layout::{Layout, LayoutSpec};
 use crate::run::{checked_pulse_energy, Backend, RunRequest, MAX_PATTERNS};
-use axum::body::Bytes;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -181,41 +180,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for CalibrationBody {
     type Rejection = ApiError;
 
     async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
-        let content_type = req
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .and_then(|v| v.to_str().ok())
-            .unwrap_or("")
-            .to_owned();
-        let essence = content_type
-            .split(';')
-            .next()
-            .unwrap_or("")
-            .trim()
-            .to_ascii_lowercase();
-        if essence != "application/json" {
-            return Err(ApiError::UnsupportedMediaType {
-                content_type: if content_type.is_empty() {
-                    "(none)".into()
-                } else {
-                    content_type
-                },
-            });
-        }
-        let body = Bytes::from_request(req, state)
-            .await
-            .map_err(|e| ApiError::MalformedBody {
-                message: e.body_text(),
-            })?;
-        let value: serde_json::Value =
-            serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
-                message: e.to_string(),
-            })?;
-        if !value.is_object() {
-            return Err(ApiError::MalformedBody {
-                message: "expected an object".into(),
-            });
-        }
+        let value = json_object_body(req, state).await?;
         parse_request(&value)
             .map(Self)
             .map_err(|errors| ApiError::InvalidRequest { errors })

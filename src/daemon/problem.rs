@@ -398,6 +398,53 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// Reads a request body that must be one JSON object: `application/json` (any parameters) or
+/// 415, readable JSON or 400, an object or 400. The typed extractors of `POST /v1/runs` and
+/// `POST /v1/calibrations` share it, so both answer a wrong body the same way before their own
+/// field checks.
+pub async fn json_object_body<S: Send + Sync>(
+    req: axum::extract::Request,
+    state: &S,
+) -> Result<serde_json::Value, ApiError> {
+    use axum::extract::FromRequest as _;
+    let content_type = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_owned();
+    let essence = content_type
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    if essence != "application/json" {
+        return Err(ApiError::UnsupportedMediaType {
+            content_type: if content_type.is_empty() {
+                "(none)".into()
+            } else {
+                content_type
+            },
+        });
+    }
+    let body = axum::body::Bytes::from_request(req, state)
+        .await
+        .map_err(|e| ApiError::MalformedBody {
+            message: e.body_text(),
+        })?;
+    let value: serde_json::Value =
+        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
+            message: e.to_string(),
+        })?;
+    if !value.is_object() {
+        return Err(ApiError::MalformedBody {
+            message: "expected an object".into(),
+        });
+    }
+    Ok(value)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,7 +2,7 @@
 
 use super::config::Config;
 use super::events::{RunEvent, Subscription};
-use super::problem::{ApiError, FieldError, Problem};
+use super::problem::{json_object_body, ApiError, FieldError, Problem};
 use super::runs::{request_digest, RunPlan, RunView, SafetyStopReport, StartError};
 use super::AppState;
 use crate::run::{
@@ -94,41 +94,7 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for RunRequestBody {
     type Rejection = ApiError;
 
     async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
-        let content_type = req
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .and_then(|v| v.to_str().ok())
-            .unwrap_or("")
-            .to_owned();
-        let essence = content_type
-            .split(';')
-            .next()
-            .unwrap_or("")
-            .trim()
-            .to_ascii_lowercase();
-        if essence != "application/json" {
-            return Err(ApiError::UnsupportedMediaType {
-                content_type: if content_type.is_empty() {
-                    "(none)".into()
-                } else {
-                    content_type
-                },
-            });
-        }
-        let body = Bytes::from_request(req, state)
-            .await
-            .map_err(|e| ApiError::MalformedBody {
-                message: e.body_text(),
-            })?;
-        let value: serde_json::Value =
-            serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
-                message: e.to_string(),
-            })?;
-        if !value.is_object() {
-            return Err(ApiError::MalformedBody {
-                message: "expected an object".into(),
-            });
-        }
+        let value = json_object_body(req, state).await?;
         Ok(Self(RunRequest::from_json(&value)))
     }
 }
