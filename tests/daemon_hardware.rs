@@ -12,6 +12,7 @@ use r3dcgi::daemon::config::{AuthConfig, Token};
 use r3dcgi::daemon::hardware::HardwareDevices;
 use r3dcgi::daemon::{self, AppState, BackendChoice, Config};
 use r3dcgi_drivers::pulser_serial::protocol::Dialect;
+use r3dcgi_sim::emulators::d4100::EmulatedD4100;
 use r3dcgi_sim::emulators::histogram_frame::HistogramFrameEmulator;
 use r3dcgi_sim::emulators::pulser::PulserEmulator;
 use r3dcgi_sim::faults::FaultPlan;
@@ -45,10 +46,21 @@ async fn get_json(client: &reqwest::Client, base: &str, path: &str) -> Value {
     r.json().await.expect("JSON")
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
-    let world = world();
-    let board = emulated_d4100(&world);
+/// The emulated instruments a hardware daemon's selectors point at, and the config naming them
+/// (the emulators run as long as this value lives).
+struct Lab {
+    board: EmulatedD4100,
+    pulser: r3dcgi_sim::emulators::pulser::EmulatorHandle,
+    detector: r3dcgi_sim::emulators::histogram_frame::HistogramFrameEmulatorHandle,
+    dir: tempfile::TempDir,
+    data_dir: std::path::PathBuf,
+    config: Config,
+}
+
+/// The D4100 on the emulated USB transport, a BNC 575 and the histogram-frame detector on ptys,
+/// all in front of `world`, and a hardware-backend config with a token that names them.
+fn lab(world: &SimWorld) -> Lab {
+    let board = emulated_d4100(world);
     let pulser = PulserEmulator::spawn(
         Dialect::Bnc575 { echo: false },
         Some(world.clone()),
@@ -57,7 +69,6 @@ async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
     .expect("pulser emulator");
     let detector = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
         .expect("histogram-frame emulator");
-
     let dir = tempfile::tempdir().expect("tempdir");
     let data_dir = dir.path().join("data");
     let mut config = Config {
@@ -73,6 +84,27 @@ async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
     config.devices.dmd = selector("usb:0451:af33");
     config.devices.pulser = selector(pulser.path());
     config.devices.detector = selector(detector.path());
+    Lab {
+        board,
+        pulser,
+        detector,
+        dir,
+        data_dir,
+        config,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
+    let world = world();
+    let Lab {
+        board,
+        pulser,
+        detector: _detector,
+        dir,
+        data_dir,
+        mut config,
+    } = lab(&world);
     // The rig's instrument, as a lab would configure it: not the default one.
     config.instrument.laser.pulse_energy_j = 2e-9;
     config.validate().expect("a valid hardware config");
@@ -199,30 +231,14 @@ async fn a_daemon_run_on_the_hardware_backend_says_hardware_everywhere() {
 async fn a_calibration_on_the_hardware_backend_is_measured_through_the_real_drivers() {
     // The operator has put a white panel at 6 m in front of the (emulated) rig.
     let world = world_of(&Scene::white_panel(6.0, 0.99, 5000.0).expect("panel"));
-    let board = emulated_d4100(&world);
-    let pulser = PulserEmulator::spawn(
-        Dialect::Bnc575 { echo: false },
-        Some(world.clone()),
-        FaultPlan::none(),
-    )
-    .expect("pulser emulator");
-    let detector = HistogramFrameEmulator::spawn(world.clone(), FaultPlan::none())
-        .expect("histogram-frame emulator");
-    let dir = tempfile::tempdir().expect("tempdir");
-    let data_dir = dir.path().join("data");
-    let mut config = Config {
-        data_dir: data_dir.clone(),
-        backend: BackendChoice::Hardware,
-        auth: AuthConfig {
-            tokens: vec![Token::new(TOKEN)],
-            open_reads: false,
-        },
-        ..Config::default()
-    };
-    config.safety.emission_permitted = Some(true);
-    config.devices.dmd = selector("usb:0451:af33");
-    config.devices.pulser = selector(pulser.path());
-    config.devices.detector = selector(detector.path());
+    let Lab {
+        board,
+        pulser,
+        detector: _detector,
+        dir: _dir,
+        data_dir: _,
+        config,
+    } = lab(&world);
     config.validate().expect("a valid hardware config");
     let devices = HardwareDevices::start_with_dmd_opener(&config.devices, board.opener());
     let state = AppState::open_with_devices(config.clone(), Some(devices)).expect("state");
