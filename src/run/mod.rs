@@ -9,8 +9,9 @@
 //!
 //! One concern per file: [`request`] (what a run is asked to do, and its validation),
 //! [`spec`] (what `spec.json` and `summary.json` hold), [`rig`] (opening a rig for a backend),
-//! [`simulate`](mod@simulate) (a whole run on a simulated rig), [`results`] (reconstruction and the results
-//! written into a folder) and [`folder`] (reading and writing a run folder's files). Everything
+//! [`simulate`](mod@simulate) (a whole run on a simulated rig), [`size`] (a run folder's
+//! estimated bytes), [`results`] (reconstruction and the results written into a folder) and
+//! [`folder`] (reading and writing a run folder's files). Everything
 //! is re-exported here, so `crate::run::X` names every item.
 
 pub mod folder;
@@ -18,6 +19,7 @@ pub mod request;
 pub mod results;
 pub mod rig;
 pub mod simulate;
+pub mod size;
 pub mod spec;
 
 pub use folder::*;
@@ -25,6 +27,7 @@ pub use request::*;
 pub use results::*;
 pub use rig::*;
 pub use simulate::*;
+pub use size::*;
 pub use spec::*;
 
 /// Default histogram bin width: 100 ps (15 mm of depth).
