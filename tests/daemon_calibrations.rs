@@ -4,154 +4,47 @@
 //! and not with `"calibration": "none"`; a calibration of another layout or a stale one is
 //! refused with a field error (or warned about); a calibration holding the rig refuses runs.
 
+mod common;
+
+use common::daemon::{config, problem, Daemon, WAIT};
 use r3dcgi::calibration::mismatch::{four_squares, Perturbation};
 use r3dcgi::calibration::StalePolicy;
-use r3dcgi::daemon::config::{AuthConfig, Token};
-use r3dcgi::daemon::{self, AppState, Config};
+use r3dcgi::daemon::{AppState, Config};
 use r3dcgi_instrument::Instrument;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-const TOKEN: &str = "calibration-token-0123456789";
-const WAIT: Duration = Duration::from_secs(120);
-
-fn config(data_dir: &Path) -> Config {
-    Config {
-        data_dir: data_dir.to_path_buf(),
-        auth: AuthConfig {
-            tokens: vec![Token::new(TOKEN)],
-            open_reads: false,
-        },
-        ..Config::default()
-    }
+/// A daemon whose simulator shows the four squares (no instrument sections of its own).
+async fn start(config: Config) -> Daemon {
+    let state = AppState::open(config).expect("state");
+    let mut scene = four_squares();
+    scene.instrument = None;
+    state.runs().set_scene(scene).expect("scene");
+    Daemon::serve(state).await
 }
 
-struct Daemon {
-    base: String,
-    client: reqwest::Client,
-    state: AppState,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    server: Option<tokio::task::JoinHandle<Result<(), daemon::DaemonError>>>,
-}
-
-impl Daemon {
-    /// A daemon whose simulator shows the four squares (no instrument sections of its own).
-    async fn start(config: Config) -> Self {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind loopback");
-        let addr = listener.local_addr().expect("addr");
-        let state = AppState::open(config).expect("state");
-        let mut scene = four_squares();
-        scene.instrument = None;
-        state.runs().set_scene(scene).expect("scene");
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(daemon::serve_listener(
-            listener,
-            state.clone(),
-            async move {
-                let _ = stopped.await;
-            },
-        ));
-        Self {
-            base: format!("http://{addr}"),
-            client: reqwest::Client::builder()
-                .timeout(WAIT)
-                .no_proxy()
-                .build()
-                .expect("client"),
-            state,
-            stop: Some(stop),
-            server: Some(server),
-        }
-    }
-
-    async fn get(&self, path: &str) -> reqwest::Response {
-        tokio::time::timeout(
-            WAIT,
-            self.client
-                .get(format!("{}{path}", self.base))
-                .bearer_auth(TOKEN)
-                .send(),
-        )
-        .await
-        .expect("answer in time")
-        .expect("request")
-    }
-
-    async fn post(&self, path: &str, body: &Value) -> reqwest::Response {
-        tokio::time::timeout(
-            WAIT,
-            self.client
-                .post(format!("{}{path}", self.base))
-                .bearer_auth(TOKEN)
-                .json(body)
-                .send(),
-        )
-        .await
-        .expect("answer in time")
-        .expect("request")
-    }
-
-    /// Posts a run and waits for its end; returns its view.
-    async fn run(&self, body: &Value) -> Value {
-        let r = self.post("/v1/runs", body).await;
-        assert_eq!(
-            r.status(),
-            StatusCode::ACCEPTED,
-            "{}",
-            r.text().await.unwrap_or_default()
-        );
-        let id = r.json::<Value>().await.expect("JSON")["id"]
-            .as_str()
-            .expect("id")
-            .to_owned();
-        let deadline = Instant::now() + WAIT;
-        loop {
-            let v: Value = self
-                .get(&format!("/v1/runs/{id}"))
-                .await
-                .json()
-                .await
-                .expect("view");
-            if !matches!(v["state"].as_str(), Some("queued") | Some("running")) {
-                assert_eq!(v["state"], "succeeded", "{v}");
-                // A run reads as ended just before its task lets go of the rig (the window
-                // issue 14 names); the next step of a test wants the rig free, so wait for it.
-                while self.state.runs().active_id().is_some() {
-                    assert!(Instant::now() < deadline, "the rig never came free: {v}");
-                    tokio::time::sleep(Duration::from_millis(20)).await;
-                }
-                return v;
+/// Posts a run and waits for its end; returns its view.
+async fn run(d: &Daemon, body: &Value) -> Value {
+    let id = d.post_run(body).await;
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let v = d.get_json(&format!("/v1/runs/{id}")).await;
+        if !matches!(v["state"].as_str(), Some("queued") | Some("running")) {
+            assert_eq!(v["state"], "succeeded", "{v}");
+            // A run reads as ended just before its task lets go of the rig (the window
+            // issue 14 names); the next step of a test wants the rig free, so wait for it.
+            let runs = d.state.as_ref().expect("in-process daemon").runs();
+            while runs.active_id().is_some() {
+                assert!(Instant::now() < deadline, "the rig never came free: {v}");
+                tokio::time::sleep(Duration::from_millis(20)).await;
             }
-            assert!(Instant::now() < deadline, "run never ended: {v}");
-            tokio::time::sleep(Duration::from_millis(20)).await;
+            return v;
         }
+        assert!(Instant::now() < deadline, "run never ended: {v}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
-
-    async fn stop(mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        if let Some(h) = self.server.take() {
-            let _ = tokio::time::timeout(WAIT, h).await;
-        }
-    }
-}
-
-async fn problem(r: reqwest::Response, status: u16, kind: &str) -> Value {
-    assert_eq!(r.status().as_u16(), status);
-    assert_eq!(
-        r.headers()
-            .get("content-type")
-            .and_then(|v| v.to_str().ok()),
-        Some("application/problem+json")
-    );
-    let v: Value = r.json().await.expect("problem JSON");
-    assert_eq!(v["type"], format!("urn:r3dcgi:problem:{kind}"), "{v}");
-    v
 }
 
 fn field_message(problem: &Value, field: &str) -> String {
@@ -225,13 +118,13 @@ fn spec_of(data_dir: &Path, run: &Value) -> Value {
 async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs() {
     let tmp = tempfile::tempdir().expect("tmp");
     let data = tmp.path().join("data");
-    let d = Daemon::start(config(&data)).await;
+    let d = start(config(&data)).await;
     let truth = Perturbation::typical(&Instrument::default()).true_instrument;
 
     // Typed body: unknown fields and wrong types are named (each of them), then the values are
     // checked; nothing runs.
     let r = d
-        .post(
+        .post_json(
             "/v1/calibrations",
             &json!({"layout": grid16(), "distance": 6, "seed": "one"}),
         )
@@ -243,7 +136,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     );
     assert!(field_message(&p, "seed").contains("invalid type"), "{p}");
     let r = d
-        .post(
+        .post_json(
             "/v1/calibrations",
             &json!({"layout": grid16(), "reflectivity": 1.5, "distance_m": -1}),
         )
@@ -252,7 +145,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     assert!(field_message(&p, "reflectivity").contains("(0, 1]"), "{p}");
     assert!(field_message(&p, "distance_m").contains("positive"), "{p}");
     let r = d
-        .post(
+        .post_json(
             "/v1/calibrations",
             &json!({"layout": grid16(), "pulses_per_pattern": 20_000}),
         )
@@ -273,7 +166,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
 
     // The calibration: dark run and white panel, seen through the true instrument.
     let r = d
-        .post(
+        .post_json(
             "/v1/calibrations",
             &json!({"layout": grid16(), "distance_m": 6.0, "true_instrument": truth.to_json()}),
         )
@@ -317,7 +210,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     .await;
 
     // A run of that layout names no calibration: the latest of its layout is used.
-    let measured = d.run(&run_body(&truth)).await;
+    let measured = run(&d, &run_body(&truth)).await;
     assert_eq!(measured["summary"]["flat_field"], "measured", "{measured}");
     let spec = spec_of(&data, &measured);
     assert_eq!(spec["calibration"]["id"], cal_id.as_str());
@@ -331,7 +224,7 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     // "none" forces the nominal instrument: the mismatch shows.
     let mut body = run_body(&truth);
     body["calibration"] = json!("none");
-    let nominal = d.run(&body).await;
+    let nominal = run(&d, &body).await;
     assert_eq!(nominal["summary"]["flat_field"], "nominal");
     assert!(spec_of(&data, &nominal)["calibration"].is_null());
     let dir = data.join("runs").join(nominal["id"].as_str().expect("id"));
@@ -346,12 +239,12 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     // calibration of another layout is simply not taken.
     let grid8 = json!({"kind": "cartesian", "cols": 8, "rows": 8, "max_radius_mm": 40});
     let r = d
-        .post("/v1/runs", &json!({"layout": grid8, "calibration": cal_id}))
+        .post_json("/v1/runs", &json!({"layout": grid8, "calibration": cal_id}))
         .await;
     let p = problem(r, 422, "invalid-request").await;
     assert!(field_message(&p, "calibration").contains("layout"), "{p}");
     let r = d
-        .post(
+        .post_json(
             "/v1/runs",
             &json!({"layout": grid8, "calibration": "/no/such/folder"}),
         )
@@ -361,34 +254,41 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
         field_message(&p, "calibration").contains("no calibration here"),
         "{p}"
     );
-    let other = d.run(&json!({"layout": grid8})).await;
+    let other = run(&d, &json!({"layout": grid8})).await;
     assert_eq!(other["summary"]["flat_field"], "nominal");
 
     // While a calibration holds the rig, runs and other calibrations are refused.
-    let held = d.state.runs().begin_calibration().await.expect("reserve");
+    let held = d
+        .state
+        .as_ref()
+        .expect("in-process daemon")
+        .runs()
+        .begin_calibration()
+        .await
+        .expect("reserve");
     problem(
-        d.post("/v1/runs", &json!({"layout": grid8})).await,
+        d.post_json("/v1/runs", &json!({"layout": grid8})).await,
         409,
         "instrument-busy",
     )
     .await;
     problem(
-        d.post("/v1/calibrations", &json!({"layout": grid8})).await,
+        d.post_json("/v1/calibrations", &json!({"layout": grid8}))
+            .await,
         409,
         "instrument-busy",
     )
     .await;
     drop(held);
-    d.run(&json!({"layout": grid8, "calibration": "none"}))
-        .await;
+    run(&d, &json!({"layout": grid8, "calibration": "none"})).await;
     d.stop().await;
 
     // Older than the configured age: refused by default ...
     let mut stale = config(&data);
     stale.calibration.max_age_hours = Some(1e-9);
-    let d = Daemon::start(stale.clone()).await;
+    let d = start(stale.clone()).await;
     let p = problem(
-        d.post("/v1/runs", &run_body(&truth)).await,
+        d.post_json("/v1/runs", &run_body(&truth)).await,
         422,
         "invalid-request",
     )
@@ -402,8 +302,8 @@ async fn a_calibration_posted_to_the_daemon_is_the_default_of_its_layouts_runs()
     // ... used with a warning under on_stale = "warn" (here as the configured default).
     stale.calibration.on_stale = StalePolicy::Warn;
     stale.calibration.default = Some(cal_id.clone());
-    let d = Daemon::start(stale).await;
-    let warned = d.run(&run_body(&truth)).await;
+    let d = start(stale).await;
+    let warned = run(&d, &run_body(&truth)).await;
     assert_eq!(warned["summary"]["flat_field"], "measured");
     let spec = spec_of(&data, &warned);
     assert_eq!(spec["calibration"]["id"], cal_id.as_str());

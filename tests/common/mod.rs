@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod daemon;
+
 use r3dcgi::acquire::{AcquisitionPlan, LaserUse};
 use r3dcgi::daemon::config::DeviceSelector;
 use r3dcgi::daemon::hardware::{DeviceStatus, HardwareDevices};
