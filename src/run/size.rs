@@ -79,7 +79,7 @@ mod tests {
 
     #[test]
     fn a_small_run_is_its_fixed_allowance_and_slice_images() {
-        let bytes = estimated_run_bytes(shape(10, 16, 8)).unwrap();
+        let bytes = estimated_run_bytes(shape(10, 16, 8)).expect("fits in u64");
         // 16 slices of 64 x 64 f64/f64/u8 images are 1.1 MB of it, the raw data under 1 kB.
         assert!(
             bytes > 2 * FIXED_BYTES && bytes < 2 * FIXED_BYTES + 200_000,
@@ -89,8 +89,8 @@ mod tests {
 
     #[test]
     fn the_raw_data_count_twice_and_grow_with_patterns_and_bins() {
-        let small = estimated_run_bytes(shape(1000, 4096, 1024)).unwrap();
-        let double = estimated_run_bytes(shape(2000, 4096, 1024)).unwrap();
+        let small = estimated_run_bytes(shape(1000, 4096, 1024)).expect("fits in u64");
+        let double = estimated_run_bytes(shape(2000, 4096, 1024)).expect("fits in u64");
         // 1000 more patterns of 4096 cells and 1024 u32 bins: 4,096 B of counts, 512 B of packed
         // bits and 1 flag byte in the chunks, 4,096 + 4,096 + 1 B in the npy files.
         assert_eq!(double - small, 1000 * (512 + 1 + 4096 + 4096 + 4096 + 1));
@@ -99,7 +99,7 @@ mod tests {
     #[test]
     fn the_issue_example_is_terabytes_and_absurd_sizes_overflow_to_none() {
         // 128 x 128 at sampling ratio 122 is about 2 M patterns; 1,048,576 bins of u32.
-        let bytes = estimated_run_bytes(shape(2_000_000, 16_384, 1_048_576)).unwrap();
+        let bytes = estimated_run_bytes(shape(2_000_000, 16_384, 1_048_576)).expect("fits in u64");
         assert!(bytes > 16_000_000_000_000, "{bytes}");
         assert_eq!(estimated_run_bytes(shape(u64::MAX, 1, 1)), None);
     }
