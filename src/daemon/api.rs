@@ -154,6 +154,8 @@ pub struct Devices {
         runs_api::post_run,
         runs_api::list_runs,
         runs_api::get_run,
+        super::retention::delete_run,
+        super::retention::patch_run,
         runs_api::cancel_run,
         runs_api::run_events,
         runs_api::run_result,
@@ -180,6 +182,7 @@ pub struct Devices {
         FieldError,
         runs_api::RunRequest,
         runs_api::RunCreated,
+        super::retention::RunPatch,
         runs_api::RunList,
         runs_api::SceneView,
         RunView,
@@ -239,7 +242,12 @@ pub fn router(state: AppState) -> Router {
             "/v1/runs",
             post(runs_api::post_run).get(runs_api::list_runs),
         )
-        .route("/v1/runs/{id}", get(runs_api::get_run))
+        .route(
+            "/v1/runs/{id}",
+            get(runs_api::get_run)
+                .delete(super::retention::delete_run)
+                .patch(super::retention::patch_run),
+        )
         .route("/v1/runs/{id}/cancel", post(runs_api::cancel_run))
         .route("/v1/runs/{id}/events", get(runs_api::run_events))
         .route("/v1/runs/{id}/preview.png", get(runs_api::run_preview))

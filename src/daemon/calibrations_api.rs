@@ -27,7 +27,9 @@ use crate::calibration::simulated::{
 use crate::calibration::store::{self, CalibrationListing};
 use crate::calibration::{Calibration, CalibrationError};
 use crate::imaging::layout::{Layout, LayoutSpec};
-use crate::run::{checked_pulse_energy, Backend, RunRequest, MAX_PATTERNS};
+use crate::run::{
+    check_pulse_train, check_time_axis, checked_pulse_energy, Backend, RunRequest, MAX_PATTERNS,
+};
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -227,13 +229,16 @@ pub fn check_request(
             None
         }
     };
-    if !(request.distance_m.is_finite() && request.distance_m > 0.0) {
+    if !(request.distance_m.is_normal() && request.distance_m > 0.0) {
         errors.push(field(
             "distance_m",
             format!("must be a positive distance, got {}", request.distance_m),
         ));
     }
-    if !(request.reflectivity > 0.0 && request.reflectivity <= 1.0) {
+    if !(request.reflectivity.is_normal()
+        && request.reflectivity > 0.0
+        && request.reflectivity <= 1.0)
+    {
         errors.push(field(
             "reflectivity",
             format!("must be in (0, 1], got {}", request.reflectivity),
@@ -253,16 +258,10 @@ pub fn check_request(
         }
     }
     let rate = request.repetition_rate_hz;
-    if !(rate.is_finite() && rate > 0.0) {
-        errors.push(field("repetition_rate_hz", "must be a positive number"));
-    } else if rate > limits.max_repetition_rate_hz {
-        errors.push(field(
-            "repetition_rate_hz",
-            format!(
-                "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
-                limits.max_repetition_rate_hz
-            ),
-        ));
+    // The same pulse-train ranges as a run: a period the pulsers hold, a burst the driver
+    // waits for.
+    for e in check_pulse_train(rate, request.pulses_per_pattern, &limits) {
+        errors.push(field(&e.field, e.message));
     }
     if !(1..=MAX_DARK_FRAMES).contains(&request.dark_frames) {
         errors.push(field(
@@ -274,7 +273,7 @@ pub fn check_request(
         ));
     }
     if let Some(s) = request.sampling_ratio {
-        if !(s.is_finite() && s > 0.0) {
+        if !(s.is_normal() && s > 0.0) {
             errors.push(field(
                 "sampling_ratio",
                 format!("must be a positive number, got {s}"),
@@ -286,8 +285,8 @@ pub fn check_request(
         bins: request.bins,
         offset_s: request.offset_ns * 1e-9,
     };
-    if let Err(e) = bins.validate() {
-        errors.push(field("bins", e.to_string()));
+    for e in check_time_axis(request.bin_width_ps, request.bins, request.offset_ns) {
+        errors.push(field(&e.field, e.message));
     }
     // The panel is lit by the configured laser: its energy must be within the limit.
     if let Err(e) = checked_pulse_energy(&config.instrument, None, &limits) {
@@ -446,7 +445,7 @@ async fn run_calibration(
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "`instrument-busy` (a run or another calibration holds the rig) or `interlock`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid fields, one entry each in `errors`", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid fields, one entry each in `errors`; or `limit-exceeded` (a `[limits]` key, named in `limit`)", body = Problem, content_type = "application/problem+json"),
         (status = 502, description = "`calibration-failed`: a device or the interlock stopped the sequence, or its data allow no estimate; nothing stored", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json"),
         (status = 504, description = "`calibration-timeout`: stopped at its deadline, the rig made safe, nothing stored", body = Problem, content_type = "application/problem+json")
@@ -464,6 +463,13 @@ pub async fn post_calibration(
             message: format!("request validation panicked: {e}"),
         })?
         .map_err(|errors| ApiError::InvalidRequest { errors })?;
+    // A calibration stores its frames' histograms too: the same bounds as a run.
+    let demand = super::limits::Demand::calibration(
+        (checked.plan.dark_frames + checked.plan.panel_patterns) as u64,
+        checked.layout.len() as u64,
+        checked.plan.bins.bins,
+    );
+    super::limits::check_for(&state, demand).await?;
     let deadline = checked.deadline();
     let reservation = state
         .runs()

@@ -407,6 +407,10 @@ pub struct Config {
     /// assumes without a calibration, and what the laser limits are checked on. On the `sim`
     /// backend it is also the simulated rig's true instrument unless a run asks for another.
     pub instrument: Instrument,
+    /// Bounds on what one run may store (`[limits]`), checked before it is created.
+    pub limits: super::limits::LimitsConfig,
+    /// Which ended runs the daemon deletes by itself (`[retention]`); none by default.
+    pub retention: super::retention::RetentionConfig,
 }
 
 impl Default for Config {
@@ -424,6 +428,8 @@ impl Default for Config {
             sim_timing: SimTiming::Fast,
             calibration: Default::default(),
             instrument: Instrument::default(),
+            limits: Default::default(),
+            retention: Default::default(),
         }
     }
 }
@@ -529,6 +535,12 @@ impl Config {
             ));
         }
         self.calibration
+            .validate()
+            .map_err(|(field, message)| ConfigError::invalid(field, message))?;
+        self.limits
+            .validate()
+            .map_err(|(field, message)| ConfigError::invalid(field, message))?;
+        self.retention
             .validate()
             .map_err(|(field, message)| ConfigError::invalid(field, message))?;
         self.instrument.validate().map_err(|e| {

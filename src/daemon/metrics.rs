@@ -40,6 +40,13 @@ pub struct RequestLabel {
     pub status: String,
 }
 
+/// Label of a deleted run.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct ReasonLabel {
+    /// Why it was deleted: `request` (`DELETE /v1/runs/{id}`) or `retention` (the policy).
+    pub reason: String,
+}
+
 /// The daemon's metrics and the registry they are exposed from.
 #[derive(Debug)]
 pub struct Metrics {
@@ -56,6 +63,8 @@ pub struct Metrics {
     pub request_seconds: Family<RequestLabel, Histogram>,
     /// Safety stops and make-safes performed.
     pub make_safe_total: Counter,
+    /// Runs deleted since the daemon started, by reason (`r3dcgi_runs_deleted_total`).
+    pub runs_deleted: Family<ReasonLabel, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -74,6 +83,7 @@ impl Default for Metrics {
             latency_histogram as fn() -> Histogram,
         );
         let make_safe_total = Counter::default();
+        let runs_deleted = Family::<ReasonLabel, Counter>::default();
         registry.register("runs", "Runs in the catalogue by state", runs.clone());
         registry.register(
             "runs_finished",
@@ -100,6 +110,11 @@ impl Default for Metrics {
             "Make-safe operations performed (end of run, stops, shutdown)",
             make_safe_total.clone(),
         );
+        registry.register(
+            "runs_deleted",
+            "Runs deleted since the daemon started, by reason (request or retention)",
+            runs_deleted.clone(),
+        );
         Self {
             registry,
             runs,
@@ -108,6 +123,7 @@ impl Default for Metrics {
             device_errors,
             request_seconds,
             make_safe_total,
+            runs_deleted,
         }
     }
 }
@@ -119,6 +135,15 @@ impl Metrics {
             .get_or_create(&DeviceErrorLabel {
                 device: device.to_owned(),
                 kind: kind.to_owned(),
+            })
+            .inc();
+    }
+
+    /// Counts one deleted run; `reason` is `request` or `retention`.
+    pub fn run_deleted(&self, reason: &str) {
+        self.runs_deleted
+            .get_or_create(&ReasonLabel {
+                reason: reason.to_owned(),
             })
             .inc();
     }

@@ -11,8 +11,10 @@ pub mod calibrations_api;
 pub mod config;
 pub mod events;
 pub mod hardware;
+pub mod limits;
 pub mod metrics;
 pub mod problem;
+pub mod retention;
 pub mod runs;
 pub mod runs_api;
 
@@ -81,6 +83,8 @@ impl AppState {
                 message: e.to_string(),
             },
         )?;
+        // Ended with the manager's shutdown signal; runs only when `[retention]` deletes anything.
+        let _retention = retention::spawn(runs.clone(), metrics.clone(), &config);
         Ok(Self {
             inner: Arc::new(Inner {
                 _rig_lock: rig_lock,

@@ -39,9 +39,18 @@ pub struct Problem {
     /// `instrument-busy`: the run that holds the instrument.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub active_run: Option<String>,
-    /// `run-not-finished`, `run-finished`: the run's state now.
+    /// `run-not-finished`, `run-finished`, `run-active`: the run's state now.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state: Option<String>,
+    /// `limit-exceeded`: the config key of the limit (`limits.max_patterns_per_run`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub limit: Option<String>,
+    /// `limit-exceeded`: what the request would need, in the limit's unit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub requested: Option<u64>,
+    /// `limit-exceeded`: what the limit allows, in the same unit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub allowed: Option<u64>,
 }
 
 /// One invalid field of a request.
@@ -211,6 +220,27 @@ pub enum ApiError {
         /// The backend.
         backend: String,
     },
+    /// What the request would create exceeds a configured limit (`[limits]`); nothing was
+    /// created.
+    #[error("{detail}")]
+    LimitExceeded {
+        /// The config key of the limit, dotted (`limits.max_run_bytes`).
+        limit: String,
+        /// What the request would need, in the limit's unit.
+        requested: u64,
+        /// What the limit allows.
+        allowed: u64,
+        /// The sentence shown to the client; it names the limit key.
+        detail: String,
+    },
+    /// The run is queued or running: it cannot be deleted until it has ended.
+    #[error("run `{id}` is {state}: cancel it or wait for it to end before deleting it")]
+    RunActive {
+        /// The run.
+        id: String,
+        /// Its state.
+        state: String,
+    },
     /// Storage failed.
     #[error("storage failed: {message}")]
     Storage {
@@ -252,6 +282,8 @@ impl ApiError {
             ApiError::InvalidIdempotencyKey { .. } => "invalid-idempotency-key",
             ApiError::IdempotencyKeyReused { .. } => "idempotency-key-reused",
             ApiError::NotSimulated { .. } => "not-simulated",
+            ApiError::LimitExceeded { .. } => "limit-exceeded",
+            ApiError::RunActive { .. } => "run-active",
             ApiError::Storage { .. } => "storage",
             ApiError::Internal { .. } => "internal",
         }
@@ -269,14 +301,17 @@ impl ApiError {
             | ApiError::InvalidRunId { .. }
             | ApiError::InvalidIdempotencyKey { .. }
             | ApiError::InvalidCalibrationId { .. } => StatusCode::BAD_REQUEST,
-            ApiError::InvalidRequest { .. } | ApiError::IdempotencyKeyReused { .. } => {
-                StatusCode::UNPROCESSABLE_ENTITY
-            }
+            // A limit: the body is small and well-formed (so not 413); what it asks for is
+            // more than this daemon is configured to store.
+            ApiError::InvalidRequest { .. }
+            | ApiError::IdempotencyKeyReused { .. }
+            | ApiError::LimitExceeded { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::InstrumentBusy { .. }
             | ApiError::CalibrationInProgress
             | ApiError::InterlockOpen { .. }
             | ApiError::RunNotFinished { .. }
             | ApiError::RunFinished { .. }
+            | ApiError::RunActive { .. }
             | ApiError::NotSimulated { .. } => StatusCode::CONFLICT,
             ApiError::DeviceUnavailable { .. } | ApiError::ShuttingDown => {
                 StatusCode::SERVICE_UNAVAILABLE
@@ -320,6 +355,8 @@ impl ApiError {
             ApiError::InvalidIdempotencyKey { .. } => "Invalid idempotency key",
             ApiError::IdempotencyKeyReused { .. } => "Idempotency key reused",
             ApiError::NotSimulated { .. } => "Not simulated",
+            ApiError::LimitExceeded { .. } => "Limit exceeded",
+            ApiError::RunActive { .. } => "Run active",
             ApiError::Storage { .. } => "Storage failure",
             ApiError::Internal { .. } => "Internal error",
         }
@@ -334,7 +371,8 @@ impl ApiError {
             ApiError::RunNotFound { id }
             | ApiError::ResultNotFound { id, .. }
             | ApiError::RunNotFinished { id, .. }
-            | ApiError::RunFinished { id, .. } => Some(format!("/v1/runs/{id}")),
+            | ApiError::RunFinished { id, .. }
+            | ApiError::RunActive { id, .. } => Some(format!("/v1/runs/{id}")),
             ApiError::CalibrationNotFound { id } => Some(format!("/v1/calibrations/{id}")),
             _ => None,
         };
@@ -353,9 +391,21 @@ impl ApiError {
                 _ => None,
             },
             state: match self {
-                ApiError::RunNotFinished { state, .. } | ApiError::RunFinished { state, .. } => {
-                    Some(state.clone())
-                }
+                ApiError::RunNotFinished { state, .. }
+                | ApiError::RunFinished { state, .. }
+                | ApiError::RunActive { state, .. } => Some(state.clone()),
+                _ => None,
+            },
+            limit: match self {
+                ApiError::LimitExceeded { limit, .. } => Some(limit.clone()),
+                _ => None,
+            },
+            requested: match self {
+                ApiError::LimitExceeded { requested, .. } => Some(*requested),
+                _ => None,
+            },
+            allowed: match self {
+                ApiError::LimitExceeded { allowed, .. } => Some(*allowed),
                 _ => None,
             },
         }
@@ -433,16 +483,145 @@ pub async fn json_object_body<S: Send + Sync>(
         .map_err(|e| ApiError::MalformedBody {
             message: e.body_text(),
         })?;
-    let value: serde_json::Value =
-        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
-            message: e.to_string(),
-        })?;
+    let value = parse_json_unique(&body)?;
     if !value.is_object() {
         return Err(ApiError::MalformedBody {
             message: "expected an object".into(),
         });
     }
     Ok(value)
+}
+
+/// Parses a JSON document the way [`serde_json::from_slice`] does, but refuses an object that
+/// names one key twice: RFC 8259 §4 leaves the meaning of duplicate names undefined (parsers
+/// differ on which one wins), so a body like `{"sampling_ratio": 0.5, "sampling_ratio": 99999}`
+/// could mean one run to a proxy that checked it and another to this daemon. The duplicate is an
+/// `invalid-request` naming the key's path (`layout.cols`, `targets[2].path`); anything else
+/// unreadable is `malformed-body`.
+pub fn parse_json_unique(bytes: &[u8]) -> Result<serde_json::Value, ApiError> {
+    use serde::de::DeserializeSeed as _;
+    let duplicate = std::cell::RefCell::new(None);
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let parsed = UniqueKeys {
+        path: String::new(),
+        duplicate: &duplicate,
+    }
+    .deserialize(&mut de)
+    .and_then(|value| de.end().map(|()| value));
+    match (parsed, duplicate.into_inner()) {
+        (Ok(value), _) => Ok(value),
+        (Err(_), Some(path)) => Err(ApiError::InvalidRequest {
+            errors: vec![FieldError {
+                message: format!(
+                    "`{path}` is given more than once in its object; give each key once"
+                ),
+                field: path,
+            }],
+        }),
+        (Err(e), None) => Err(ApiError::MalformedBody {
+            message: e.to_string(),
+        }),
+    }
+}
+
+/// Builds a [`serde_json::Value`] while it is parsed, remembering where it is (`path`) so a
+/// duplicate key can be named; the first duplicate found is left in `duplicate`.
+struct UniqueKeys<'a> {
+    path: String,
+    duplicate: &'a std::cell::RefCell<Option<String>>,
+}
+
+impl UniqueKeys<'_> {
+    fn child(&self, path: String) -> Self {
+        UniqueKeys {
+            path,
+            duplicate: self.duplicate,
+        }
+    }
+}
+
+impl<'de> serde::de::DeserializeSeed<'de> for UniqueKeys<'_> {
+    type Value = serde_json::Value;
+
+    fn deserialize<D: serde::Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_any(self)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for UniqueKeys<'_> {
+    type Value = serde_json::Value;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("a JSON value")
+    }
+
+    fn visit_bool<E>(self, v: bool) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::Bool(v))
+    }
+
+    fn visit_i64<E>(self, v: i64) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::from(v))
+    }
+
+    fn visit_u64<E>(self, v: u64) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::from(v))
+    }
+
+    fn visit_f64<E>(self, v: f64) -> Result<Self::Value, E> {
+        // JSON text has no NaN or infinity, so this is always a number.
+        Ok(serde_json::Number::from_f64(v)
+            .map_or(serde_json::Value::Null, serde_json::Value::Number))
+    }
+
+    fn visit_str<E>(self, v: &str) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::String(v.to_owned()))
+    }
+
+    fn visit_string<E>(self, v: String) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::String(v))
+    }
+
+    fn visit_unit<E>(self) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::Null)
+    }
+
+    fn visit_none<E>(self) -> Result<Self::Value, E> {
+        Ok(serde_json::Value::Null)
+    }
+
+    fn visit_some<D: serde::Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_any(self)
+    }
+
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+        let mut items = Vec::new();
+        while let Some(v) =
+            seq.next_element_seed(self.child(format!("{}[{}]", self.path, items.len())))?
+        {
+            items.push(v);
+        }
+        Ok(serde_json::Value::Array(items))
+    }
+
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+        use serde::de::Error as _;
+        let mut object = serde_json::Map::new();
+        while let Some(key) = map.next_key::<String>()? {
+            let path = if self.path.is_empty() {
+                key.clone()
+            } else {
+                format!("{}.{key}", self.path)
+            };
+            if object.contains_key(&key) {
+                let message = format!("duplicate key `{path}`");
+                *self.duplicate.borrow_mut() = Some(path);
+                return Err(A::Error::custom(message));
+            }
+            let value = map.next_value_seed(self.child(path))?;
+            object.insert(key, value);
+        }
+        Ok(serde_json::Value::Object(object))
+    }
 }
 
 #[cfg(test)]
@@ -455,6 +634,67 @@ mod tests {
         assert_eq!(p.problem_type, "urn:r3dcgi:problem:not-found");
         assert_eq!(p.status, 404);
         assert_eq!(p.instance.as_deref(), Some("/x"));
+    }
+
+    #[test]
+    fn duplicate_keys_are_named_by_their_path_and_other_json_reads_as_serde_json_does() {
+        let dup = |text: &str| match parse_json_unique(text.as_bytes()) {
+            Err(ApiError::InvalidRequest { errors }) => errors[0].field.clone(),
+            other => panic!("{text}: expected a duplicate, got {other:?}"),
+        };
+        assert_eq!(
+            dup(r#"{"sampling_ratio": 0.5, "sampling_ratio": 99999}"#),
+            "sampling_ratio"
+        );
+        assert_eq!(
+            dup(r#"{"layout": {"cols": 8, "rows": 8, "cols": 9}}"#),
+            "layout.cols"
+        );
+        assert_eq!(dup(r#"{"t": [{}, {"p": 1, "p": 1}]}"#), "t[1].p");
+        let text =
+            r#"{"a": [1, -2, 3.5e-3, "x", null, true, {"b": {}}], "c": 18446744073709551615}"#;
+        let ours = parse_json_unique(text.as_bytes()).expect("valid");
+        let theirs: serde_json::Value = serde_json::from_str(text).expect("valid");
+        assert_eq!(ours, theirs);
+        for bad in ["{", "{\"a\": 1} x", "", "[1,]"] {
+            assert!(
+                matches!(
+                    parse_json_unique(bad.as_bytes()),
+                    Err(ApiError::MalformedBody { .. })
+                ),
+                "{bad}"
+            );
+        }
+    }
+
+    proptest::proptest! {
+        /// Any JSON serde_json reads is read the same (its maps have unique keys by
+        /// construction, so nothing is refused).
+        #[test]
+        fn unique_key_parsing_agrees_with_serde_json(v in json_value()) {
+            let text = v.to_string();
+            let ours = parse_json_unique(text.as_bytes());
+            proptest::prop_assert_eq!(ours.ok(), Some(v));
+        }
+    }
+
+    fn json_value() -> impl proptest::strategy::Strategy<Value = serde_json::Value> {
+        use proptest::prelude::*;
+        let leaf = prop_oneof![
+            Just(serde_json::Value::Null),
+            any::<bool>().prop_map(serde_json::Value::Bool),
+            any::<i64>().prop_map(serde_json::Value::from),
+            any::<u64>().prop_map(serde_json::Value::from),
+            (-1e300f64..1e300).prop_map(serde_json::Value::from),
+            "[a-z\\\"]{0,6}".prop_map(serde_json::Value::String),
+        ];
+        leaf.prop_recursive(4, 32, 6, |inner| {
+            prop_oneof![
+                proptest::collection::vec(inner.clone(), 0..6).prop_map(serde_json::Value::Array),
+                proptest::collection::btree_map("[a-z]{1,3}", inner, 0..6)
+                    .prop_map(|m| serde_json::Value::Object(m.into_iter().collect())),
+            ]
+        })
     }
 
     #[test]

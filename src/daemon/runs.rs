@@ -122,6 +122,8 @@ pub struct RunView {
     /// When finished: the same summary `r3dcgi simulate` writes.
     #[schema(value_type = Option<Object>)]
     pub summary: Option<serde_json::Value>,
+    /// Marked kept (`PATCH /v1/runs/{id}` with `{"kept": true}`): retention never deletes it.
+    pub kept: bool,
 }
 
 impl RunView {
@@ -157,6 +159,7 @@ impl RunView {
             request: rec.request.clone(),
             error: rec.error.clone(),
             summary: rec.summary.clone(),
+            kept: rec.kept,
         }
     }
 
@@ -469,6 +472,7 @@ impl RunManager {
             error: None,
             summary: None,
             first_pattern_unix_s: None,
+            kept: false,
         };
         self.inner.catalogue.insert(&record)?;
         let prepared = Arc::new(prepared);

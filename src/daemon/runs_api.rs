@@ -259,7 +259,7 @@ fn created(view_id: &str, state: &str) -> Response {
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "`instrument-busy` (names the active run) or `interlock`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid fields, one entry each in `errors`; or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid fields, one entry each in `errors` (a duplicated key included); a reused idempotency key; or `limit-exceeded`: the run would exceed a `[limits]` key (named in `limit`, with `requested` and `allowed`)", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json")
     )
 )]
@@ -299,6 +299,9 @@ pub async fn post_run(
             });
         }
     }
+    // After the idempotency lookup: a retry of a run that exists is answered with it, even if
+    // the data directory has grown (by that very run) past a limit since.
+    super::limits::check_for(&state, super::limits::run_demand(&prepared)).await?;
     let plan = RunPlan {
         request: normalised,
         prepared,

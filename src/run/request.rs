@@ -94,6 +94,118 @@ pub struct RunRequest {
 /// calibration exists.
 pub const NO_CALIBRATION: &str = "none";
 
+/// Slowest repetition rate a run may ask for, Hz: a period of 1000 s. The pulser is given the
+/// period `1 / rate`, and both units must hold it: the BNC 575's T0 period tops out at 1000 s in
+/// the most conservative of its drivers' published ranges (others quote 5000 s), the SRS
+/// DG645's burst period (`BURP`) at 2000 s and its internal rate (`TRAT`) starts at 1 mHz. A
+/// rate like `5e-324` Hz would make the period infinite, which no pulser holds.
+pub const MIN_REPETITION_RATE_HZ: f64 = 1e-3;
+
+/// Finest histogram bin a run may ask for, ps: the TTTR detector counts time in whole
+/// picoseconds, and no TCSPC board we know resolves finer.
+pub const MIN_BIN_WIDTH_PS: f64 = 1.0;
+/// Widest histogram bin, ps: 1 ms, the detector drivers' own bound.
+pub const MAX_BIN_WIDTH_PS: f64 = 1e9;
+/// Latest start of bin 0 after the pulse, ns: 1 s, the TTTR detector's bound on the offset.
+pub const MAX_OFFSET_NS: f64 = 1e9;
+/// Least energy a pulse may be declared with, J: about one photon at 1550 nm (1.28e-19 J);
+/// a smaller figure is not a pulse but a typo (or a subnormal number).
+pub const MIN_PULSE_ENERGY_J: f64 = 1e-19;
+/// Longest burst (pulses per pattern over the repetition rate), s: the serial pulser driver
+/// waits for a software-triggered burst to end and refuses longer ones.
+pub const MAX_BURST_S: f64 = r3dcgi_drivers::pulser_serial::MAX_BURST_S;
+
+/// Whether `v` is a number a physical quantity can be: finite and either zero or a normal
+/// float (a subnormal is below every physical resolution here and loses precision when
+/// inverted or scaled), within `min ..= max`.
+fn in_range(v: f64, min: f64, max: f64) -> bool {
+    v.is_finite() && (v == 0.0 || v.is_normal()) && v >= min && v <= max
+}
+
+/// The checks of the pulse train every run and calibration is given: the repetition rate within
+/// what the pulsers can hold and the config allows, and a burst (`pulses_per_pattern` pulses)
+/// short enough for the driver to wait for. `pulses_per_pattern` is checked against its own
+/// limits elsewhere; a zero is left to that check.
+pub fn check_pulse_train(
+    repetition_rate_hz: f64,
+    pulses_per_pattern: u32,
+    limits: &RunLimits,
+) -> Vec<InvalidField> {
+    let mut errors = Vec::new();
+    let rate = repetition_rate_hz;
+    if !in_range(rate, f64::MIN_POSITIVE, f64::MAX) {
+        errors.push(InvalidField::new(
+            "repetition_rate_hz",
+            format!("must be a positive number, got {rate}"),
+        ));
+    } else if rate < MIN_REPETITION_RATE_HZ {
+        errors.push(InvalidField::new(
+            "repetition_rate_hz",
+            format!(
+                "{rate} Hz is a period of {} s, longer than the pulsers hold; at least \
+                 {MIN_REPETITION_RATE_HZ} Hz (a 1000 s period)",
+                1.0 / rate
+            ),
+        ));
+    } else if rate > limits.max_repetition_rate_hz {
+        errors.push(InvalidField::new(
+            "repetition_rate_hz",
+            format!(
+                "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
+                limits.max_repetition_rate_hz
+            ),
+        ));
+    } else if pulses_per_pattern > 0 {
+        let burst_s = f64::from(pulses_per_pattern) / rate;
+        if burst_s > MAX_BURST_S {
+            errors.push(InvalidField::new(
+                "pulses_per_pattern",
+                format!(
+                    "{pulses_per_pattern} pulses at {rate} Hz make a {burst_s} s burst per \
+                     pattern; at most {MAX_BURST_S} s"
+                ),
+            ));
+        }
+    }
+    errors
+}
+
+/// The checks of a histogram time axis, each naming its request field: `bin_width_ps`,
+/// `bins`, `offset_ns`.
+pub fn check_time_axis(bin_width_ps: f64, bins: u32, offset_ns: f64) -> Vec<InvalidField> {
+    let mut errors = Vec::new();
+    if !in_range(bin_width_ps, MIN_BIN_WIDTH_PS, MAX_BIN_WIDTH_PS) {
+        errors.push(InvalidField::new(
+            "bin_width_ps",
+            format!("must be in {MIN_BIN_WIDTH_PS} ..= {MAX_BIN_WIDTH_PS} ps, got {bin_width_ps}"),
+        ));
+    }
+    if !(1..=BinSettings::MAX_BINS).contains(&bins) {
+        errors.push(InvalidField::new(
+            "bins",
+            format!("must be in 1 ..= {}, got {bins}", BinSettings::MAX_BINS),
+        ));
+    }
+    if !in_range(offset_ns, 0.0, MAX_OFFSET_NS) {
+        errors.push(InvalidField::new(
+            "offset_ns",
+            format!("must be in 0 ..= {MAX_OFFSET_NS} ns, got {offset_ns}"),
+        ));
+    }
+    if errors.is_empty() {
+        // What the detectors check themselves, so nothing passes here that they refuse.
+        let settings = BinSettings {
+            bin_width_s: bin_width_ps * 1e-12,
+            bins,
+            offset_s: offset_ns * 1e-9,
+        };
+        if let Err(e) = settings.validate() {
+            errors.push(InvalidField::new("bins", e.to_string()));
+        }
+    }
+    errors
+}
+
 fn default_sampling_ratio() -> f64 {
     0.5
 }
@@ -315,10 +427,13 @@ impl RunRequest {
     /// axis. `skip` names fields that already failed to deserialise (not reported twice).
     pub fn check_values(&self, limits: &RunLimits, skip: &[&str]) -> Vec<InvalidField> {
         let mut errors = Vec::new();
-        if !(self.sampling_ratio.is_finite() && self.sampling_ratio > 0.0) {
+        if !in_range(self.sampling_ratio, f64::MIN_POSITIVE, MAX_PATTERNS as f64) {
             errors.push(InvalidField::new(
                 "sampling_ratio",
-                format!("must be a positive number, got {}", self.sampling_ratio),
+                format!(
+                    "must be a positive number of patterns per cell (at most {MAX_PATTERNS}), got {}",
+                    self.sampling_ratio
+                ),
             ));
         }
         if self.pulses_per_pattern == 0 {
@@ -337,26 +452,18 @@ impl RunRequest {
                 ));
             }
         }
-        let rate = self.repetition_rate_hz;
-        if !(rate.is_finite() && rate > 0.0) {
-            errors.push(InvalidField::new(
-                "repetition_rate_hz",
-                "must be a positive number",
-            ));
-        } else if rate > limits.max_repetition_rate_hz {
-            errors.push(InvalidField::new(
-                "repetition_rate_hz",
-                format!(
-                    "{rate} Hz exceeds the limit laser.max_repetition_rate_hz = {} Hz",
-                    limits.max_repetition_rate_hz
-                ),
-            ));
-        }
+        errors.extend(check_pulse_train(
+            self.repetition_rate_hz,
+            self.pulses_per_pattern,
+            limits,
+        ));
         if let Some(e) = self.pulse_energy_j {
-            if !(e.is_finite() && e > 0.0) {
+            if !in_range(e, MIN_PULSE_ENERGY_J, f64::MAX) {
                 errors.push(InvalidField::new(
                     "pulse_energy_j",
-                    "must be a positive number",
+                    format!(
+                        "must be a positive energy of at least {MIN_PULSE_ENERGY_J} J, got {e}"
+                    ),
                 ));
             }
         }
@@ -366,9 +473,11 @@ impl RunRequest {
                 format!("must be in 8..=1024, got {}", self.image_size),
             ));
         }
-        if let Err(e) = self.bin_settings().validate() {
-            errors.push(InvalidField::new("bins", e.to_string()));
-        }
+        errors.extend(check_time_axis(
+            self.bin_width_ps,
+            self.bins,
+            self.offset_ns,
+        ));
         errors.retain(|e| !skip.contains(&e.field.as_str()));
         errors
     }
@@ -424,8 +533,11 @@ pub fn checked_pulse_energy(
     } else {
         "instrument.laser.pulse_energy_j"
     };
-    if !(e.is_finite() && e > 0.0) {
-        return Err(InvalidField::new(field, "must be a positive number"));
+    if !in_range(e, MIN_PULSE_ENERGY_J, f64::MAX) {
+        return Err(InvalidField::new(
+            field,
+            format!("must be a positive energy of at least {MIN_PULSE_ENERGY_J} J, got {e}"),
+        ));
     }
     if let Some(max) = limits.max_pulse_energy_j {
         if e > max {
@@ -738,4 +850,279 @@ pub fn prepare_run(
         plan,
         calibration: None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use r3dcgi_drivers::pulser_serial::protocol::{
+        Dialect, Edge, PulserSetup, TriggerSource as WireTrigger,
+    };
+    use serde_json::{json, Value};
+    use std::sync::OnceLock;
+
+    /// Every numeric field of a run request.
+    const NUMERIC_FIELDS: [&str; 9] = [
+        "sampling_ratio",
+        "seed",
+        "pulses_per_pattern",
+        "repetition_rate_hz",
+        "pulse_energy_j",
+        "bins",
+        "bin_width_ps",
+        "offset_ns",
+        "image_size",
+    ];
+
+    /// The daemon's default limits (`[laser]`, `[layouts]`), with the fastest rate any pulser
+    /// here is asked for.
+    fn limits() -> RunLimits {
+        RunLimits {
+            max_repetition_rate_hz: crate::run::MAX_REPETITION_RATE_HZ,
+            max_pulses_per_pattern: Some(10_000),
+            max_pulse_energy_j: Some(1e-6),
+            max_cells: Some(16_384),
+        }
+    }
+
+    fn layout() -> Layout {
+        static BUILT: OnceLock<Layout> = OnceLock::new();
+        BUILT
+            .get_or_init(|| {
+                LayoutSpec::cartesian(8, 8, 25.0)
+                    .build()
+                    .expect("an 8 x 8 layout")
+            })
+            .clone()
+    }
+
+    fn setup() -> RunSetup {
+        RunSetup {
+            backend: Backend::Emulated,
+            scene: no_scene(),
+            instrument: Some(Instrument::default()),
+            timing: SimTiming::Fast,
+            limits: limits(),
+        }
+    }
+
+    /// Validation as the daemon does it: parse, then prepare (which checks every value).
+    fn validate(body: &Value) -> std::result::Result<PreparedRun, Vec<InvalidField>> {
+        let parsed = RunRequest::from_json(body);
+        if !parsed.errors.is_empty() {
+            return Err(parsed.errors);
+        }
+        prepare_run(&parsed.request, setup(), layout())
+    }
+
+    /// What both serial pulsers' drivers would do with the settings before the first byte is
+    /// sent: the settings' own check, the driver's bound on a burst, and each dialect's encoding
+    /// (which refuses times beyond what it writes), plus the period range both units hold
+    /// (100 ns ..= 1000 s, see [`MIN_REPETITION_RATE_HZ`]).
+    fn pulser_accepts(s: &PulserSettings) -> std::result::Result<(), String> {
+        s.validate().map_err(|e| e.to_string())?;
+        let burst = s.period_s * f64::from(s.pulses_per_trigger);
+        if !(burst.is_finite() && burst <= MAX_BURST_S) {
+            return Err(format!("a {burst} s burst"));
+        }
+        if !(100e-9..=1000.0).contains(&s.period_s) {
+            return Err(format!("a period of {} s", s.period_s));
+        }
+        let setup = PulserSetup {
+            period_s: s.period_s,
+            width_s: s.width_s,
+            delay_s: s.delay_s,
+            pulses_per_trigger: s.pulses_per_trigger,
+            trigger: WireTrigger::Software,
+            external_edge: Edge::Rising,
+            trigger_level_v: None,
+        };
+        for dialect in [Dialect::Bnc575 { echo: false }, Dialect::Dg645] {
+            dialect
+                .configure_commands(&setup)
+                .map_err(|e| format!("{dialect:?}: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// JSON numbers of every kind: any finite double (subnormals included), integers of
+    /// either sign, and the edges of the ranges.
+    fn json_number() -> impl Strategy<Value = Value> {
+        let edges = [
+            5e-324,
+            -5e-324,
+            f64::MIN_POSITIVE,
+            -0.0,
+            0.0,
+            1e-3,
+            9.999e-4,
+            1e7,
+            1.0000001e7,
+            1e-19,
+            0.99,
+            1e9,
+            1.0000001e9,
+            3600.0,
+            f64::MAX,
+        ];
+        prop_oneof![
+            any::<f64>().prop_filter_map("JSON has no NaN or infinity", |v| {
+                serde_json::Number::from_f64(v).map(Value::Number)
+            }),
+            (-1e12f64..1e12).prop_map(Value::from),
+            any::<i64>().prop_map(Value::from),
+            any::<u64>().prop_map(Value::from),
+            (0u64..100_000).prop_map(Value::from),
+            proptest::sample::select(edges.to_vec()).prop_map(Value::from),
+        ]
+    }
+
+    #[test]
+    fn a_repetition_rate_whose_period_no_pulser_holds_is_refused_by_name() {
+        let layout = json!({"kind": "cartesian", "cols": 8, "rows": 8});
+        for rate in [5e-324, 1e-300, 9e-4, 0.0, -1.0] {
+            let errors =
+                validate(&json!({"layout": layout, "repetition_rate_hz": rate})).expect_err("slow");
+            assert_eq!(errors[0].field, "repetition_rate_hz", "{rate}: {errors:?}");
+        }
+        let slow = validate(&json!({"layout": layout, "repetition_rate_hz": 1e-3}))
+            .expect("the slowest rate");
+        pulser_accepts(&slow.plan.pulser).expect("a 1000 s period");
+        // 10,000 pulses at 1 Hz is a 10,000 s burst, beyond what the driver waits for.
+        let errors = validate(
+            &json!({"layout": layout, "repetition_rate_hz": 1.0, "pulses_per_pattern": 10_000}),
+        )
+        .expect_err("long burst");
+        assert_eq!(errors[0].field, "pulses_per_pattern", "{errors:?}");
+    }
+
+    #[test]
+    fn subnormal_negative_and_out_of_range_values_name_their_field() {
+        let base = RunRequest::new(LayoutSpec::cartesian(8, 8, 25.0));
+        let cases: [(&str, RunRequest); 8] = [
+            (
+                "sampling_ratio",
+                RunRequest {
+                    sampling_ratio: 5e-324,
+                    ..base.clone()
+                },
+            ),
+            (
+                "pulse_energy_j",
+                RunRequest {
+                    pulse_energy_j: Some(5e-324),
+                    ..base.clone()
+                },
+            ),
+            (
+                "pulse_energy_j",
+                RunRequest {
+                    pulse_energy_j: Some(f64::NAN),
+                    ..base.clone()
+                },
+            ),
+            (
+                "bin_width_ps",
+                RunRequest {
+                    bin_width_ps: 0.5,
+                    ..base.clone()
+                },
+            ),
+            (
+                "bin_width_ps",
+                RunRequest {
+                    bin_width_ps: f64::INFINITY,
+                    ..base.clone()
+                },
+            ),
+            (
+                "offset_ns",
+                RunRequest {
+                    offset_ns: -1.0,
+                    ..base.clone()
+                },
+            ),
+            (
+                "offset_ns",
+                RunRequest {
+                    offset_ns: 5e-324,
+                    ..base.clone()
+                },
+            ),
+            (
+                "bins",
+                RunRequest {
+                    bins: 0,
+                    ..base.clone()
+                },
+            ),
+        ];
+        for (field, req) in cases {
+            let errors = req.check_values(&limits(), &[]);
+            assert!(
+                errors.iter().any(|e| e.field == field),
+                "{field}: {errors:?}"
+            );
+        }
+        assert!(base.check_values(&limits(), &[]).is_empty());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(600))]
+
+        /// Whatever JSON number a numeric field holds, validation either refuses it with an
+        /// error naming that field, or the run it prepares is one the pulsers and the detector
+        /// accept.
+        #[test]
+        fn any_number_is_refused_by_name_or_makes_a_run_the_devices_accept(
+            field in proptest::sample::select(NUMERIC_FIELDS.to_vec()),
+            number in json_number(),
+        ) {
+            let mut body = json!({"layout": {"kind": "cartesian", "cols": 8, "rows": 8}});
+            body[field] = number.clone();
+            match validate(&body) {
+                Err(errors) => prop_assert!(
+                    errors.iter().any(|e| e.field == field),
+                    "{field} = {number}: the errors do not name it: {errors:?}"
+                ),
+                Ok(prepared) => {
+                    let pulser = pulser_accepts(&prepared.plan.pulser);
+                    prop_assert!(pulser.is_ok(), "{field} = {number}: the pulser refuses {pulser:?}");
+                    prop_assert!(prepared.plan.bins.validate().is_ok(), "{field} = {number}");
+                    prop_assert!(prepared.plan.bins.bin_width_s >= MIN_BIN_WIDTH_PS * 1e-12);
+                    prop_assert!(prepared.plan.bins.offset_s <= MAX_OFFSET_NS * 1e-9);
+                    let energy = prepared.nominal.instrument.laser.pulse_energy_j;
+                    prop_assert!((MIN_PULSE_ENERGY_J..=1e-6).contains(&energy), "{energy}");
+                }
+            }
+        }
+
+        /// The same with every double, NaN and the infinities included (what a caller building
+        /// a request in code, not from JSON, can put in).
+        #[test]
+        fn any_double_in_a_float_field_is_refused_by_name_or_in_range(
+            which in 0usize..5,
+            v in prop_oneof![any::<f64>(), Just(f64::NAN), Just(f64::INFINITY), Just(f64::NEG_INFINITY), Just(5e-324)],
+        ) {
+            let mut req = RunRequest::new(LayoutSpec::cartesian(8, 8, 25.0));
+            let field = match which {
+                0 => { req.sampling_ratio = v; "sampling_ratio" }
+                1 => { req.repetition_rate_hz = v; "repetition_rate_hz" }
+                2 => { req.pulse_energy_j = Some(v); "pulse_energy_j" }
+                3 => { req.bin_width_ps = v; "bin_width_ps" }
+                _ => { req.offset_ns = v; "offset_ns" }
+            };
+            let errors = req.check_values(&limits(), &[]);
+            if errors.is_empty() {
+                prop_assert!(v.is_finite() && (v == 0.0 || v.is_normal()), "{field} = {v} passed");
+                match prepare_run(&req, setup(), layout()) {
+                    Ok(prepared) => prop_assert!(pulser_accepts(&prepared.plan.pulser).is_ok()),
+                    Err(errors) => prop_assert!(errors.iter().any(|e| e.field == field), "{errors:?}"),
+                }
+            } else {
+                prop_assert!(errors.iter().any(|e| e.field == field), "{field} = {v}: {errors:?}");
+            }
+        }
+    }
 }

@@ -14,8 +14,9 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-/// The schema version this program writes and understands.
-const SCHEMA_VERSION: i64 = 1;
+/// The schema version this program writes and understands. Version 2 added the `kept` column;
+/// a version-1 database is migrated in place when it is opened (its runs are not kept).
+const SCHEMA_VERSION: i64 = 2;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS runs (
@@ -31,7 +32,8 @@ CREATE TABLE IF NOT EXISTS runs (
     patterns_total       INTEGER NOT NULL DEFAULT 0,
     error                TEXT,
     summary              TEXT,
-    first_pattern_unix_s REAL
+    first_pattern_unix_s REAL,
+    kept                 INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS runs_by_created ON runs (created_unix_s DESC, id DESC);
 CREATE INDEX IF NOT EXISTS runs_by_state ON runs (state, created_unix_s DESC, id DESC);
@@ -39,7 +41,7 @@ CREATE INDEX IF NOT EXISTS runs_by_state ON runs (state, created_unix_s DESC, id
 
 const COLUMNS: &str = "id, state, created_unix_s, started_unix_s, finished_unix_s, request, \
      idempotency_key, request_digest, patterns_done, patterns_total, error, summary, \
-     first_pattern_unix_s";
+     first_pattern_unix_s, kept";
 
 /// Where a run is in its life; the last three and `Succeeded` are final.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
@@ -140,6 +142,9 @@ pub struct RunRecord {
     pub summary: Option<serde_json::Value>,
     /// Time the first histogram was stored (for "POST to first pattern" latency).
     pub first_pattern_unix_s: Option<f64>,
+    /// Marked to be kept: the retention policy never deletes it.
+    #[serde(default)]
+    pub kept: bool,
 }
 
 /// The run catalogue; one per data directory, shared between the HTTP handlers and the workers.
@@ -167,6 +172,7 @@ struct RawRow {
     error: Option<String>,
     summary: Option<String>,
     first_pattern_unix_s: Option<f64>,
+    kept: bool,
 }
 
 impl RawRow {
@@ -185,6 +191,7 @@ impl RawRow {
             error: row.get(10)?,
             summary: row.get(11)?,
             first_pattern_unix_s: row.get(12)?,
+            kept: row.get(13)?,
         })
     }
 
@@ -226,6 +233,7 @@ impl RawRow {
             error,
             summary,
             first_pattern_unix_s: self.first_pattern_unix_s,
+            kept: self.kept,
         })
     }
 }
@@ -313,6 +321,9 @@ impl Catalogue {
             .map_err(err)?;
         let tx = conn.transaction().map_err(err)?;
         tx.execute_batch(SCHEMA).map_err(err)?;
+        if version < 2 {
+            add_kept_column(&tx).map_err(err)?;
+        }
         if version < SCHEMA_VERSION {
             tx.pragma_update(None, "user_version", SCHEMA_VERSION)
                 .map_err(err)?;
@@ -354,7 +365,7 @@ impl Catalogue {
         let inserted = conn.execute(
             &format!(
                 "INSERT INTO runs ({COLUMNS}) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)"
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)"
             ),
             params![
                 rec.id,
@@ -370,6 +381,7 @@ impl Catalogue {
                 rec.error.as_ref().map(json_text),
                 rec.summary.as_ref().map(json_text),
                 first,
+                rec.kept,
             ],
         );
         match inserted {
@@ -559,6 +571,47 @@ impl Catalogue {
         Ok(ids)
     }
 
+    /// Removes run `id`'s row (its folder is the caller's business). NotFound for an unknown
+    /// id. The idempotency key it held is free again.
+    pub fn delete(&self, id: &str) -> Result<()> {
+        let changed = self
+            .conn()
+            .execute("DELETE FROM runs WHERE id = ?1", params![id])
+            .map_err(|e| self.err(e))?;
+        self.found(id, changed)
+    }
+
+    /// Marks run `id` kept (the retention policy never deletes it) or not. NotFound for an
+    /// unknown id.
+    pub fn set_kept(&self, id: &str, kept: bool) -> Result<()> {
+        let changed = self
+            .conn()
+            .execute("UPDATE runs SET kept = ?1 WHERE id = ?2", params![kept, id])
+            .map_err(|e| self.err(e))?;
+        self.found(id, changed)
+    }
+
+    /// The runs the retention policy may delete: ended and not kept, the longest-ended first
+    /// (by finish time, else creation time, then id).
+    pub fn retention_candidates(&self) -> Result<Vec<RunRecord>> {
+        let raws = {
+            let conn = self.conn();
+            let mut stmt = conn
+                .prepare_cached(&format!(
+                    "SELECT {COLUMNS} FROM runs \
+                     WHERE state NOT IN ('queued', 'running') AND kept = 0 \
+                     ORDER BY COALESCE(finished_unix_s, created_unix_s), id"
+                ))
+                .map_err(|e| self.err(e))?;
+            let rows = stmt
+                .query_map([], RawRow::from_row)
+                .map_err(|e| self.err(e))?;
+            rows.collect::<rusqlite::Result<Vec<RawRow>>>()
+                .map_err(|e| self.err(e))?
+        };
+        raws.into_iter().map(|r| r.decode(&self.path)).collect()
+    }
+
     /// How many runs are in each state, every state listed (zero included) so gauges exported
     /// from it never go missing.
     pub fn count_by_state(&self) -> Result<Vec<(RunState, u64)>> {
@@ -586,6 +639,20 @@ impl Catalogue {
         }
         Ok(counts)
     }
+}
+
+/// Schema 1 -> 2: the `kept` column. `CREATE TABLE IF NOT EXISTS` leaves an old table as it
+/// was, so the column is added only where it is missing (a new database has it already).
+fn add_kept_column(conn: &Connection) -> rusqlite::Result<()> {
+    let present: i64 = conn.query_row(
+        "SELECT COUNT(*) FROM pragma_table_info('runs') WHERE name = 'kept'",
+        [],
+        |row| row.get(0),
+    )?;
+    if present == 0 {
+        conn.execute_batch("ALTER TABLE runs ADD COLUMN kept INTEGER NOT NULL DEFAULT 0")?;
+    }
+    Ok(())
 }
 
 /// A new run id: `r-` + UTC time `YYYYMMDDTHHMMSSZ` + `-` + 6 hex digits from a random source,
@@ -670,6 +737,7 @@ mod tests {
             error: None,
             summary: None,
             first_pattern_unix_s: None,
+            kept: false,
         }
     }
 
@@ -932,6 +1000,76 @@ mod tests {
             .pragma_query_value(None, "journal_mode", |row| row.get(0))
             .unwrap();
         assert_eq!(mode, "wal");
+    }
+
+    #[test]
+    fn delete_and_kept_act_on_one_row_and_retention_skips_active_and_kept_runs() {
+        let (_dir, cat) = open_temp();
+        for (id, t) in [("r-a", 1.0), ("r-b", 2.0), ("r-c", 3.0), ("r-d", 4.0)] {
+            cat.insert(&record(id, t)).unwrap();
+        }
+        cat.finish("r-b", RunState::Succeeded, None, None, 20.0)
+            .unwrap();
+        cat.finish("r-a", RunState::Failed, None, None, 30.0)
+            .unwrap();
+        cat.finish("r-c", RunState::Cancelled, None, None, 10.0)
+            .unwrap();
+        cat.set_state("r-d", RunState::Running, 5.0).unwrap();
+        cat.set_kept("r-c", true).unwrap();
+        assert!(cat.get("r-c").unwrap().unwrap().kept);
+        // Ended first first; the kept and the running ones never.
+        let ids: Vec<String> = cat
+            .retention_candidates()
+            .unwrap()
+            .into_iter()
+            .map(|r| r.id)
+            .collect();
+        assert_eq!(ids, ["r-b", "r-a"]);
+        cat.set_kept("r-c", false).unwrap();
+        assert!(!cat.get("r-c").unwrap().unwrap().kept);
+        cat.delete("r-b").unwrap();
+        assert_eq!(cat.get("r-b").unwrap(), None);
+        assert_eq!(cat.delete("r-b").unwrap_err().kind(), "run-not-found");
+        assert_eq!(
+            cat.set_kept("r-zz", true).unwrap_err().kind(),
+            "run-not-found"
+        );
+    }
+
+    #[test]
+    fn a_version_1_database_is_migrated_and_its_runs_stay_readable() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("runs.db");
+        {
+            // The version-1 table, as the previous release created it.
+            let conn = Connection::open(&path).unwrap();
+            conn.execute_batch(
+                "CREATE TABLE runs (id TEXT PRIMARY KEY NOT NULL, state TEXT NOT NULL, \
+                 created_unix_s REAL NOT NULL, started_unix_s REAL, finished_unix_s REAL, \
+                 request TEXT NOT NULL, idempotency_key TEXT UNIQUE, request_digest TEXT, \
+                 patterns_done INTEGER NOT NULL DEFAULT 0, \
+                 patterns_total INTEGER NOT NULL DEFAULT 0, error TEXT, summary TEXT, \
+                 first_pattern_unix_s REAL); \
+                 INSERT INTO runs (id, state, created_unix_s, finished_unix_s, request) \
+                 VALUES ('r-old', 'succeeded', 1.0, 2.0, '{}'); \
+                 PRAGMA user_version = 1;",
+            )
+            .unwrap();
+        }
+        let cat = Catalogue::open(&path).unwrap();
+        let old = cat.get("r-old").unwrap().unwrap();
+        assert_eq!(old.state, RunState::Succeeded);
+        assert!(!old.kept);
+        cat.set_kept("r-old", true).unwrap();
+        let version: i64 = cat
+            .conn()
+            .pragma_query_value(None, "user_version", |row| row.get(0))
+            .unwrap();
+        assert_eq!(version, SCHEMA_VERSION);
+        drop(cat);
+        // Opening again changes nothing.
+        let cat = Catalogue::open(&path).unwrap();
+        assert!(cat.get("r-old").unwrap().unwrap().kept);
     }
 
     #[test]
