@@ -823,10 +823,8 @@ pub async fn put_scene(
             },
         });
     }
-    let value: serde_json::Value =
-        serde_json::from_slice(&body).map_err(|e| ApiError::MalformedBody {
-            message: e.to_string(),
-        })?;
+    // A scene object naming a key twice is refused, as every request body is.
+    let value = super::problem::parse_json_unique(&body)?;
     let invalid = |message: String| ApiError::InvalidRequest {
         errors: vec![field("scene", message)],
     };
