@@ -376,7 +376,7 @@ async fn kept_is_set_by_patch_shown_in_the_view_and_spared_by_retention_by_age()
     })
     .await
     .expect("pass");
-    assert_eq!(report.deleted, [old.clone()]);
+    assert_eq!(report.deleted, std::slice::from_ref(&old));
     assert!(report.errors.is_empty(), "{report:?}");
     problem(
         d.get(&format!("/v1/runs/{old}")).await,
@@ -430,7 +430,7 @@ async fn retention_by_size_deletes_the_longest_ended_runs_until_the_total_fits()
     })
     .await
     .expect("pass");
-    assert_eq!(report.deleted, [ids[0].clone()], "{report:?}");
+    assert_eq!(report.deleted, ids[..1], "{report:?}");
     assert_eq!(run_count(&d).await, 2);
     for id in &ids[1..] {
         assert_eq!(
