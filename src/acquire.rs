@@ -522,7 +522,20 @@ pub async fn acquire_with(
                     device: "engine".into(),
                     operation: "safety-stop".into(),
                     kind: RunErrorKind::SafetyStop,
-                    message: "stopped by a safety stop request: laser disarmed, DMD parked".into(),
+                    // Says what the make-safe just confirmed, never more.
+                    message: format!(
+                        "stopped by a safety stop request: {}, {}",
+                        if safety.laser_disarmed {
+                            "laser disarmed"
+                        } else {
+                            "the laser could NOT be confirmed disarmed"
+                        },
+                        if safety.dmd_parked {
+                            "DMD parked"
+                        } else {
+                            "the DMD could not be confirmed parked"
+                        }
+                    ),
                     pattern: Some(histograms.len() as u64),
                 }),
             ),

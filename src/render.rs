@@ -80,6 +80,30 @@ fn ramp(t: f64) -> [u8; 3] {
 
 /// Writes an `n x n` depth map in colour (near = blue, far = yellow); `None` pixels are black.
 pub fn write_depth(path: &Path, depth_m: &[Option<f64>], n: usize) -> Result<()> {
+    let (side, data) = depth_pixels(depth_m, n);
+    write_png(path, side, side, png::ColorType::Rgb, &data)
+}
+
+/// [`write_depth`]'s picture as PNG bytes in memory, for a live preview that is served without
+/// touching the disk (concurrent requests then never see a half-replaced file).
+pub fn encode_depth_png(depth_m: &[Option<f64>], n: usize) -> Result<Vec<u8>> {
+    let (side, data) = depth_pixels(depth_m, n);
+    let mut out = Vec::new();
+    let in_memory = Path::new("(in-memory preview.png)");
+    {
+        let mut enc = png::Encoder::new(&mut out, side as u32, side as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().map_err(|e| Error::io(in_memory, e))?;
+        w.write_image_data(&data)
+            .map_err(|e| Error::io(in_memory, e))?;
+        w.finish().map_err(|e| Error::io(in_memory, e))?;
+    }
+    Ok(out)
+}
+
+/// The RGB pixels of a depth map, upscaled: the side in pixels and the row-major bytes.
+fn depth_pixels(depth_m: &[Option<f64>], n: usize) -> (usize, Vec<u8>) {
     let known: Vec<f64> = depth_m.iter().flatten().copied().collect();
     let lo = known.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = known.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -94,7 +118,7 @@ pub fn write_depth(path: &Path, depth_m: &[Option<f64>], n: usize) -> Result<()>
             }
         }
     }
-    write_png(path, side, side, png::ColorType::Rgb, &data)
+    (side, data)
 }
 
 /// Draws the cell map of a layout over its field square, `side` pixels wide: each cell in its

@@ -61,13 +61,16 @@ pub struct Interlock {
 /// `GET /v1/ready`: whether the daemon can take runs now.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct Ready {
-    /// `storage` and `backend` both passed. The interlock is reported but does not make the
+    /// `storage`, `backend` and `safety` all passed. The interlock is reported but does not make the
     /// daemon unready: reads, and runs on a permitting interlock later, still work.
     pub ready: bool,
     /// The data directory is writable.
     pub storage: Check,
     /// The device backend is available.
     pub backend: Check,
+    /// Not latched unsafe: every make-safe so far confirmed the laser disarmed, or an operator
+    /// acknowledged the one that did not (`POST /v1/safety/acknowledge`).
+    pub safety: Check,
     /// The interlock.
     pub interlock: Interlock,
 }
@@ -161,6 +164,7 @@ pub struct Devices {
         runs_api::run_slice_logpolar,
         runs_api::run_preview,
         runs_api::safety_stop,
+        super::safety::acknowledge,
         runs_api::get_scene,
         runs_api::put_scene,
         runs_api::metrics,
@@ -185,6 +189,8 @@ pub struct Devices {
         RunView,
         Progress,
         SafetyStopReport,
+        super::runs::AcknowledgeReport,
+        super::safety::Latched,
         calibrations_api::CalibrationRequest,
         calibrations_api::CalibrationList,
         crate::calibration::store::CalibrationListing
@@ -250,6 +256,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/v1/runs/{id}/{file}", get(runs_api::run_result))
         .route("/v1/safety/stop", post(runs_api::safety_stop))
+        .route("/v1/safety/acknowledge", post(super::safety::acknowledge))
         .route(
             "/v1/calibrations",
             post(calibrations_api::post_calibration).get(calibrations_api::list_calibrations),
@@ -323,7 +330,7 @@ pub async fn health(State(state): State<AppState>) -> Json<Health> {
     })
 }
 
-/// Readiness: storage writable and backend available; reports the interlock.
+/// Readiness: storage writable, backend available, not latched unsafe; reports the interlock.
 #[utoipa::path(
     get,
     path = "/v1/ready",
@@ -374,11 +381,22 @@ pub async fn ready(State(state): State<AppState>) -> Response {
             },
         },
     };
+    let safety = match state.runs().unsafe_latched() {
+        None => Check {
+            ok: true,
+            detail: "not latched: every make-safe confirmed the laser disarmed".to_owned(),
+        },
+        Some(latched) => Check {
+            ok: false,
+            detail: latched.describe(),
+        },
+    };
     let interlock_ok = state.runs().interlock_permits();
     let body = Ready {
-        ready: storage.ok && backend.ok,
+        ready: storage.ok && backend.ok && safety.ok,
         storage,
         backend,
+        safety,
         interlock: Interlock {
             emission_permitted: interlock_ok.is_ok(),
             source: match &config.safety.interlock_input {

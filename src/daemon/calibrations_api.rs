@@ -444,7 +444,7 @@ async fn run_calibration(
         (status = 201, description = "Measured and stored; `Location` names it", body = CalibrationListing),
         (status = 400, description = "Malformed body", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
-        (status = 409, description = "`instrument-busy` (a run or another calibration holds the rig) or `interlock`", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "`instrument-busy` (a run or another calibration holds the rig), `interlock`, or `unsafe-latched` (a make-safe could not confirm the laser disarmed; see `POST /v1/safety/acknowledge`)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid fields, one entry each in `errors`", body = Problem, content_type = "application/problem+json"),
         (status = 502, description = "`calibration-failed`: a device or the interlock stopped the sequence, or its data allow no estimate; nothing stored", body = Problem, content_type = "application/problem+json"),
@@ -475,6 +475,9 @@ pub async fn post_calibration(
             StartError::Interlock(message) => ApiError::InterlockOpen { message },
             StartError::Unavailable(message) => ApiError::DeviceUnavailable { message },
             StartError::ShuttingDown => ApiError::ShuttingDown,
+            StartError::UnsafeLatched(latched) => ApiError::UnsafeLatched {
+                message: latched.describe(),
+            },
             StartError::Storage(e) => ApiError::Storage {
                 message: e.to_string(),
             },

@@ -56,6 +56,9 @@ pub struct Metrics {
     pub request_seconds: Family<RequestLabel, Histogram>,
     /// Safety stops and make-safes performed.
     pub make_safe_total: Counter,
+    /// 1 while the daemon is latched unsafe (a make-safe could not confirm the laser disarmed),
+    /// else 0.
+    pub safety_unsafe: Gauge,
 }
 
 fn latency_histogram() -> Histogram {
@@ -74,6 +77,7 @@ impl Default for Metrics {
             latency_histogram as fn() -> Histogram,
         );
         let make_safe_total = Counter::default();
+        let safety_unsafe = Gauge::default();
         registry.register("runs", "Runs in the catalogue by state", runs.clone());
         registry.register(
             "runs_finished",
@@ -100,6 +104,11 @@ impl Default for Metrics {
             "Make-safe operations performed (end of run, stops, shutdown)",
             make_safe_total.clone(),
         );
+        registry.register(
+            "safety_unsafe",
+            "1 while latched unsafe: a make-safe could not confirm the laser disarmed (cleared by POST /v1/safety/acknowledge)",
+            safety_unsafe.clone(),
+        );
         Self {
             registry,
             runs,
@@ -108,6 +117,7 @@ impl Default for Metrics {
             device_errors,
             request_seconds,
             make_safe_total,
+            safety_unsafe,
         }
     }
 }

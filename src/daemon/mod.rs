@@ -3,7 +3,8 @@
 //! [`api::router`] builds the whole HTTP surface from an [`AppState`], so tests drive it
 //! in-process; [`serve`] binds, serves and shuts down gracefully. Configuration is in [`config`],
 //! access control in [`auth`], the error bodies in [`problem`], runs in [`runs`] and their
-//! endpoints in [`runs_api`], real devices in [`hardware`], metrics in [`metrics`].
+//! endpoints in [`runs_api`], real devices in [`hardware`], metrics in [`metrics`], the latched unsafe state in
+//! [`safety`].
 
 pub mod api;
 pub mod auth;
@@ -15,6 +16,7 @@ pub mod metrics;
 pub mod problem;
 pub mod runs;
 pub mod runs_api;
+pub mod safety;
 
 pub use api::{router, ApiDoc};
 pub use config::{BackendChoice, Config, ConfigError, Overrides};

@@ -153,6 +153,13 @@ pub enum ApiError {
     /// The daemon is shutting down.
     #[error("the daemon is shutting down and takes no new runs")]
     ShuttingDown,
+    /// A make-safe could not confirm the laser disarmed: runs and calibrations are refused until
+    /// an operator acknowledges it and a make-safe confirms (`POST /v1/safety/acknowledge`).
+    #[error("{message}")]
+    UnsafeLatched {
+        /// What latched and what to do.
+        message: String,
+    },
     /// The run id is not a valid id (it could never name a run).
     #[error("`{id}` is not a run id (expected r-<time>-<hex>)")]
     InvalidRunId {
@@ -244,6 +251,7 @@ impl ApiError {
             ApiError::InterlockOpen { .. } => "interlock",
             ApiError::DeviceUnavailable { .. } => "device-unavailable",
             ApiError::ShuttingDown => "shutting-down",
+            ApiError::UnsafeLatched { .. } => "unsafe-latched",
             ApiError::InvalidRunId { .. } => "invalid-run-id",
             ApiError::RunNotFound { .. } => "run-not-found",
             ApiError::ResultNotFound { .. } => "result-not-found",
@@ -277,6 +285,7 @@ impl ApiError {
             | ApiError::InterlockOpen { .. }
             | ApiError::RunNotFinished { .. }
             | ApiError::RunFinished { .. }
+            | ApiError::UnsafeLatched { .. }
             | ApiError::NotSimulated { .. } => StatusCode::CONFLICT,
             ApiError::DeviceUnavailable { .. } | ApiError::ShuttingDown => {
                 StatusCode::SERVICE_UNAVAILABLE
@@ -312,6 +321,7 @@ impl ApiError {
             ApiError::InterlockOpen { .. } => "Emission not permitted",
             ApiError::DeviceUnavailable { .. } => "Device unavailable",
             ApiError::ShuttingDown => "Shutting down",
+            ApiError::UnsafeLatched { .. } => "Latched unsafe",
             ApiError::InvalidRunId { .. } => "Invalid run id",
             ApiError::RunNotFound { .. } => "Run not found",
             ApiError::ResultNotFound { .. } => "Result not found",

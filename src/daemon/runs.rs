@@ -12,6 +12,7 @@ use super::config::Config;
 use super::events::RunEvents;
 use super::hardware::HardwareDevices;
 use super::metrics::Metrics;
+use super::safety::{self, Latched, MakeSafeSource, SafetyLatch};
 use crate::acquire::{
     acquire_with, AcquisitionOutcome, PatternSink, RunControl, RunError, RunErrorKind, RunStatus,
     StopReason,
@@ -63,6 +64,9 @@ pub enum StartError {
     /// The daemon is shutting down.
     #[error("the daemon is shutting down")]
     ShuttingDown,
+    /// A make-safe could not confirm the laser disarmed; an operator must acknowledge it first.
+    #[error("{}", .0.describe())]
+    UnsafeLatched(Latched),
     /// The catalogue or the run folder failed.
     #[error(transparent)]
     Storage(#[from] storage::StorageError),
@@ -203,17 +207,96 @@ pub struct SafetyStopReport {
     pub errors: Vec<String>,
     /// Time from the request to the rig being safe, s.
     pub latency_s: f64,
+    /// The stopped run's state when this answer was given: normally ended (`failed`), since the
+    /// answer waits (bounded) for the run to be recorded ended; `running` only if that took
+    /// longer than the bound.
+    pub run_state: Option<String>,
+    /// The latched unsafe state after the stop, if latched (this stop or an earlier make-safe
+    /// could not confirm the laser disarmed); runs are refused until it is acknowledged.
+    pub unsafe_latched: Option<Latched>,
     /// What was made safe: `run` (the active run's rig), `idle-rig` (the hardware rig with no
     /// run), `calibration` (the rig of the calibration it stopped) or `nothing-open` (simulated
     /// backends keep no rig between runs).
     pub scope: String,
 }
 
+/// What `POST /v1/safety/acknowledge` did: a make-safe confirmed the laser disarmed.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct AcknowledgeReport {
+    /// The latch this cleared (null: the daemon was not latched; the make-safe still ran).
+    pub cleared: Option<Latched>,
+    /// Always true here: the latch is cleared only when the pulser confirms it.
+    pub laser_disarmed: bool,
+    /// Whether the DMD confirmed it is parked (true when no DMD is open).
+    pub dmd_parked: bool,
+    /// Failures met on the way (none of them about the laser).
+    pub errors: Vec<String>,
+    /// What was made safe: `idle-rig` (the hardware rig) or `nothing-open` (the simulated and
+    /// emulated backends open their instruments per run, and those of the run that latched
+    /// ended with it).
+    pub scope: String,
+}
+
+/// Why `POST /v1/safety/acknowledge` kept the latch.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum AcknowledgeError {
+    /// The make-safe could not confirm the laser disarmed.
+    #[error("the make-safe could not confirm the laser disarmed ({reason}); the daemon stays latched unsafe")]
+    NotConfirmed {
+        /// What the make-safe met.
+        reason: String,
+        /// The latch, still in place.
+        latched: Option<Box<Latched>>,
+    },
+    /// A run holds the rig.
+    #[error("run {active} holds the rig; stop it (POST /v1/safety/stop) first")]
+    Busy {
+        /// The run.
+        active: String,
+    },
+    /// A calibration holds the rig.
+    #[error("a calibration holds the rig; stop it (POST /v1/safety/stop) first")]
+    Calibrating,
+    /// The confirmed state could not be recorded (the latch file could not be removed).
+    #[error("the latch could not be cleared: {message}")]
+    LatchFile {
+        /// What went wrong.
+        message: String,
+    },
+}
+
+impl AcknowledgeError {
+    /// A stable, machine-readable class of the error.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            AcknowledgeError::NotConfirmed { .. } => "not-confirmed",
+            AcknowledgeError::Busy { .. } => "busy",
+            AcknowledgeError::Calibrating => "calibrating",
+            AcknowledgeError::LatchFile { .. } => "latch-file",
+        }
+    }
+}
+
 /// The live part of the active run: what the preview reconstructs from.
 struct LiveRun {
     prepared: Arc<PreparedRun>,
     data: Mutex<LiveData>,
-    preview: Mutex<Option<usize>>,
+    /// The latest preview and how many patterns it shows. Held while a new one is rendered, so
+    /// concurrent requests wait for that one rendering and share its bytes.
+    preview: Mutex<Option<(usize, axum::body::Bytes)>>,
+}
+
+/// The live preview of a run, as [`RunManager::preview`] finds it.
+#[derive(Debug, Clone)]
+pub enum LivePreview {
+    /// The run is not the active one (it ended, or never ran in this process).
+    NotActive,
+    /// The run is active but no histogram has been stored yet: nothing to show.
+    NoDataYet,
+    /// The depth map of the histograms stored so far, as PNG bytes.
+    Png(axum::body::Bytes),
+    /// The reconstruction or the encoding failed.
+    Failed(String),
 }
 
 struct LiveData {
@@ -247,6 +330,10 @@ struct Inner {
     scene: RwLock<Arc<Scene>>,
     shutting_down: watch::Sender<bool>,
     create_lock: tokio::sync::Mutex<()>,
+    /// Held by `POST /v1/runs` with an idempotency key from its key lookup until its run is
+    /// created, so concurrent retries of one request cannot both miss the lookup.
+    idempotency_lock: tokio::sync::Mutex<()>,
+    latch: SafetyLatch,
 }
 
 /// The run manager; cheap to clone.
@@ -323,7 +410,7 @@ impl RunManager {
                 config: config.clone(),
                 runs_dir,
                 catalogue,
-                metrics,
+                metrics: metrics.clone(),
                 hardware,
                 rig_slot: Arc::new(tokio::sync::Mutex::new(None)),
                 active: Mutex::new(None),
@@ -332,8 +419,21 @@ impl RunManager {
                 scene: RwLock::new(Arc::new(scene)),
                 shutting_down,
                 create_lock: tokio::sync::Mutex::new(()),
+                idempotency_lock: tokio::sync::Mutex::new(()),
+                latch: SafetyLatch::open(&config.data_dir, metrics.safety_unsafe.clone()),
             }),
         })
+    }
+
+    /// The latched unsafe state, if latched.
+    pub fn unsafe_latched(&self) -> Option<Latched> {
+        self.inner.latch.latched()
+    }
+
+    /// Serialises idempotent creations: hold the guard from the key's lookup until the run is
+    /// created (or refused), and a concurrent retry with the same key finds that run.
+    pub async fn idempotency_guard(&self) -> tokio::sync::MutexGuard<'_, ()> {
+        self.inner.idempotency_lock.lock().await
     }
 
     /// The catalogue.
@@ -510,6 +610,9 @@ impl RunManager {
         if let Some(active) = self.active_id() {
             return Err(StartError::Busy { active });
         }
+        if let Some(latched) = self.inner.latch.latched() {
+            return Err(StartError::UnsafeLatched(latched));
+        }
         if self.calibration_control().is_some() {
             return Err(StartError::Calibrating);
         }
@@ -647,8 +750,10 @@ impl RunManager {
                 };
                 self.finish_run(&id, &events, RunState::Failed, Some(&error), None);
                 let _ = safe.send(Some(safety.clone()));
-                let _ = done.send(Some(safety));
+                // The slot is free before anyone waiting for the end hears of it, so what they
+                // do next (a new POST) is judged on the ended state.
                 self.set_active(None);
+                let _ = done.send(Some(safety));
                 return;
             }
         };
@@ -733,6 +838,21 @@ impl RunManager {
             self.inner.metrics.device_error(&e.device, e.kind.as_str());
         }
         let safety = outcome.safety.clone();
+        // Latched before anything can see the run ended, so the next POST is refused.
+        let source = match outcome.status {
+            RunStatus::Failed => MakeSafeSource::RunFailed,
+            _ => MakeSafeSource::RunEnd,
+        };
+        if self
+            .inner
+            .latch
+            .observe(&safety, source, Some(&id))
+            .is_some()
+        {
+            if let Some(reason) = safety::unconfirmed_reason(&safety) {
+                note_unconfirmed_disarm(&mut outcome, &reason);
+            }
+        }
         let _ = safe.send(Some(safety.clone()));
         // Results are CPU work and file I/O: off the async threads.
         let results_dir = dir.clone();
@@ -781,8 +901,10 @@ impl RunManager {
         drop(live);
         self.finish_run(&id, &events, state, error.as_ref(), summary.as_ref());
         tracing::info!(run = %id, state = state.as_str(), "run ended");
-        let _ = done.send(Some(safety));
+        // The slot is free before anyone waiting for the end (a safety stop, a cancel) hears of
+        // it, so what they do next is judged on the ended state.
         self.set_active(None);
+        let _ = done.send(Some(safety));
     }
 
     /// After an engine failure that left no outcome: make the rig safe and recover what storage
@@ -901,17 +1023,19 @@ impl RunManager {
     }
 
     /// Makes the rig safe now: the active run is aborted and fails; with no run, the idle
-    /// hardware rig is disarmed and parked. Never refused.
+    /// hardware rig is disarmed and parked. Never refused. Answers once the run is recorded
+    /// ended (bounded by [`SAFETY_STOP_WAIT`] more), so what the caller reads or posts next sees
+    /// the ended run; a make-safe that cannot confirm the laser disarmed latches the daemon
+    /// unsafe.
     pub async fn safety_stop(&self) -> SafetyStopReport {
         let t = Instant::now();
         self.inner.metrics.make_safe_total.inc();
         if let Some(active) = self.active() {
             active.control.stop(StopReason::SafetyStop);
-            let mut finished = active.safe.clone();
+            let mut safe = active.safe.clone();
             let report: Option<SafetyReport> = {
                 let waited =
-                    tokio::time::timeout(SAFETY_STOP_WAIT, finished.wait_for(|s| s.is_some()))
-                        .await;
+                    tokio::time::timeout(SAFETY_STOP_WAIT, safe.wait_for(|s| s.is_some())).await;
                 match waited {
                     Ok(Ok(r)) => r.clone(),
                     _ => None,
@@ -922,13 +1046,30 @@ impl RunManager {
                 Some(r) => r,
                 None => self.make_safe_slot().await,
             };
+            let latency_s = t.elapsed().as_secs_f64();
+            let latched =
+                self.inner
+                    .latch
+                    .observe(&report, MakeSafeSource::SafetyStop, Some(&active.id));
+            // The rig is safe; the answer waits for the run to be recorded ended (its results
+            // written), so the run never reads `running` after this answer.
+            let mut finished = active.finished.clone();
+            let _ =
+                tokio::time::timeout(SAFETY_STOP_WAIT, finished.wait_for(|s| s.is_some())).await;
+            let run_state = self
+                .view(&active.id)
+                .ok()
+                .flatten()
+                .map(|v| v.state.as_str().to_owned());
             return SafetyStopReport {
                 stopped_run: Some(active.id),
                 laser_disarmed: report.laser_disarmed,
                 dmd_parked: report.dmd_parked,
                 errors: report.errors,
-                latency_s: t.elapsed().as_secs_f64(),
+                latency_s,
                 scope: "run".into(),
+                run_state,
+                unsafe_latched: latched,
             };
         }
         if let Some(control) = self.calibration_control() {
@@ -940,6 +1081,10 @@ impl RunManager {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
             let report = self.make_safe_slot().await;
+            let latched = self
+                .inner
+                .latch
+                .observe(&report, MakeSafeSource::SafetyStop, None);
             return SafetyStopReport {
                 stopped_run: None,
                 laser_disarmed: report.laser_disarmed,
@@ -947,10 +1092,16 @@ impl RunManager {
                 errors: report.errors,
                 latency_s: t.elapsed().as_secs_f64(),
                 scope: "calibration".into(),
+                run_state: None,
+                unsafe_latched: latched,
             };
         }
         let has_rig = self.inner.rig_slot.lock().await.is_some() || self.inner.hardware.is_some();
         let report = self.make_safe_slot().await;
+        let latched = self
+            .inner
+            .latch
+            .observe(&report, MakeSafeSource::SafetyStop, None);
         SafetyStopReport {
             stopped_run: None,
             laser_disarmed: report.laser_disarmed,
@@ -958,7 +1109,49 @@ impl RunManager {
             errors: report.errors,
             latency_s: t.elapsed().as_secs_f64(),
             scope: if has_rig { "idle-rig" } else { "nothing-open" }.into(),
+            run_state: None,
+            unsafe_latched: latched,
         }
+    }
+
+    /// `POST /v1/safety/acknowledge`: an operator says the rig has been seen to. A fresh
+    /// make-safe must confirm the laser disarmed before the latch is cleared; `Err` (the latch
+    /// kept) says why it was not. Refused while a run or a calibration holds the rig (the latch
+    /// refuses new ones, so only one started before it could).
+    pub async fn acknowledge_unsafe(&self) -> Result<AcknowledgeReport, AcknowledgeError> {
+        let _guard = self.inner.create_lock.lock().await;
+        if let Some(active) = self.active_id() {
+            return Err(AcknowledgeError::Busy { active });
+        }
+        if self.calibration_control().is_some() {
+            return Err(AcknowledgeError::Calibrating);
+        }
+        self.inner.metrics.make_safe_total.inc();
+        let has_rig = self.inner.rig_slot.lock().await.is_some() || self.inner.hardware.is_some();
+        let report = self.make_safe_slot().await;
+        let scope = if has_rig { "idle-rig" } else { "nothing-open" }.to_owned();
+        if let Some(reason) = safety::unconfirmed_reason(&report) {
+            let latched = self
+                .inner
+                .latch
+                .observe(&report, MakeSafeSource::Acknowledge, None);
+            return Err(AcknowledgeError::NotConfirmed {
+                reason,
+                latched: latched.map(Box::new),
+            });
+        }
+        let cleared = self
+            .inner
+            .latch
+            .clear()
+            .map_err(|message| AcknowledgeError::LatchFile { message })?;
+        Ok(AcknowledgeReport {
+            cleared,
+            laser_disarmed: report.laser_disarmed,
+            dmd_parked: report.dmd_parked,
+            errors: report.errors,
+            scope,
+        })
     }
 
     /// Shutdown: no new runs, the active run is interrupted and made safe, its results written,
@@ -980,6 +1173,9 @@ impl RunManager {
             }
         }
         let report = self.make_safe_slot().await;
+        self.inner
+            .latch
+            .observe(&report, MakeSafeSource::Shutdown, None);
         tracing::info!(
             laser_disarmed = report.laser_disarmed,
             dmd_parked = report.dmd_parked,
@@ -991,14 +1187,15 @@ impl RunManager {
     }
 
     /// The live preview of the active run `id`: the depth map reconstructed from the histograms
-    /// stored so far, written to `preview.png` in its folder (recomputed only when new patterns
-    /// arrived). `None`: `id` is not the active run.
-    pub async fn preview(&self, id: &str) -> Option<Result<PathBuf, String>> {
-        let active = self.active().filter(|a| a.id == id)?;
-        let dir = self.run_dir(id);
+    /// stored so far, kept in memory and recomputed only when new patterns arrived.
+    pub async fn preview(&self, id: &str) -> LivePreview {
+        let Some(active) = self.active().filter(|a| a.id == id) else {
+            return LivePreview::NotActive;
+        };
         let live = active.live.clone();
-        let out = tokio::task::spawn_blocking(move || live_preview(&dir, &live)).await;
-        Some(out.unwrap_or_else(|_| Err("the preview computation panicked".into())))
+        tokio::task::spawn_blocking(move || live_preview(&live))
+            .await
+            .unwrap_or_else(|_| LivePreview::Failed("the preview computation panicked".into()))
     }
 
     /// Counts in the catalogue by state, for `/metrics`.
@@ -1013,21 +1210,29 @@ impl RunManager {
     }
 }
 
-fn live_preview(dir: &Path, live: &LiveRun) -> Result<PathBuf, String> {
-    let path = dir.join("preview.png");
+/// The preview of `live`, rendered at most once per new data: the cache's lock is held while
+/// rendering, so concurrent requests wait for that rendering and share its bytes (before, each
+/// wrote `preview.png` through one temporary file, and a request whose temporary file another
+/// had just renamed away got "No such file or directory").
+fn live_preview(live: &LiveRun) -> LivePreview {
+    let mut cached = match live.preview.lock() {
+        Ok(c) => c,
+        Err(p) => p.into_inner(),
+    };
     let (patterns, histograms) = {
         let data = match live.data.lock() {
             Ok(d) => d,
             Err(p) => p.into_inner(),
         };
-        let mut cached = match live.preview.lock() {
-            Ok(c) => c,
-            Err(p) => p.into_inner(),
-        };
-        if *cached == Some(data.patterns.len()) && path.is_file() {
-            return Ok(path);
+        let n = data.patterns.len();
+        if n == 0 {
+            return LivePreview::NoDataYet;
         }
-        *cached = Some(data.patterns.len());
+        if let Some((shown, png)) = cached.as_ref() {
+            if *shown == n {
+                return LivePreview::Png(png.clone());
+            }
+        }
         let bins = live.prepared.plan.bins.bins as usize;
         (
             data.patterns.clone(),
@@ -1038,8 +1243,14 @@ fn live_preview(dir: &Path, live: &LiveRun) -> Result<PathBuf, String> {
             },
         )
     };
-    run::write_preview(&path, &live.prepared, &patterns, &histograms).map_err(|e| e.to_string())?;
-    Ok(path)
+    match run::preview_png(&live.prepared, &patterns, &histograms) {
+        Ok(png) => {
+            let png = axum::body::Bytes::from(png);
+            *cached = Some((patterns.len(), png.clone()));
+            LivePreview::Png(png)
+        }
+        Err(e) => LivePreview::Failed(e.to_string()),
+    }
 }
 
 /// Where the sink keeps the run's chunk file and live data up to date.
@@ -1128,6 +1339,28 @@ impl PatternSink for DaemonSink {
             self.flush()?;
         }
         Ok(())
+    }
+}
+
+/// Says in the run's error that its make-safe could not confirm the laser disarmed and the daemon
+/// latched: appended to the error that ended the run, or, for a run that ended without one (not
+/// a success), as its error.
+fn note_unconfirmed_disarm(outcome: &mut AcquisitionOutcome, reason: &str) {
+    let note = format!(
+        "the make-safe could not confirm the laser disarmed ({reason}); the daemon is latched unsafe until POST /v1/safety/acknowledge"
+    );
+    match &mut outcome.error {
+        Some(e) => e.message = format!("{}; {note}", e.message),
+        None if outcome.status != RunStatus::Succeeded => {
+            outcome.error = Some(RunError {
+                device: "pulser".into(),
+                operation: "make_safe".into(),
+                kind: RunErrorKind::Device(r3dcgi_drivers::ErrorKind::State),
+                message: note,
+                pattern: None,
+            });
+        }
+        None => {}
     }
 }
 

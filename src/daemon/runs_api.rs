@@ -3,7 +3,7 @@
 use super::config::Config;
 use super::events::{RunEvent, Subscription};
 use super::problem::{json_object_body, ApiError, FieldError, Problem};
-use super::runs::{request_digest, RunPlan, RunView, SafetyStopReport, StartError};
+use super::runs::{request_digest, LivePreview, RunPlan, RunView, SafetyStopReport, StartError};
 use super::AppState;
 use crate::run::{
     checked_pulse_energy, prepare_run, Backend, InvalidField, ParsedRunRequest, PreparedRun,
@@ -257,7 +257,7 @@ fn created(view_id: &str, state: &str) -> Response {
         (status = 202, description = "Run accepted; `Location` names it", body = RunCreated),
         (status = 400, description = "Malformed body or idempotency key", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
-        (status = 409, description = "`instrument-busy` (names the active run) or `interlock`", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "`instrument-busy` (names the active run), `interlock`, or `unsafe-latched` (a make-safe could not confirm the laser disarmed; see `POST /v1/safety/acknowledge`)", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid fields, one entry each in `errors`; or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json")
@@ -281,6 +281,12 @@ pub async fn post_run(
         prepared,
         normalised,
     } = parsed;
+    // Atomic on the key: concurrent retries of one request wait here, and the second finds the
+    // run the first created instead of both missing the lookup (the second then got 409 busy).
+    let _idempotent = match &key {
+        Some(_) => Some(state.runs().idempotency_guard().await),
+        None => None,
+    };
     if let Some(k) = &key {
         if let Some(existing) = state
             .runs()
@@ -311,6 +317,9 @@ pub async fn post_run(
         Err(StartError::Unavailable(message)) => Err(ApiError::DeviceUnavailable { message }),
         Err(StartError::Calibrating) => Err(ApiError::CalibrationInProgress),
         Err(StartError::ShuttingDown) => Err(ApiError::ShuttingDown),
+        Err(StartError::UnsafeLatched(latched)) => Err(ApiError::UnsafeLatched {
+            message: latched.describe(),
+        }),
         Err(StartError::Storage(storage::StorageError::DuplicateIdempotencyKey {
             key,
             existing_id,
@@ -708,28 +717,27 @@ pub async fn run_preview(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let view = load_view(&state, &id)?;
-    let path = match state.runs().preview(&id).await {
-        Some(Ok(p)) => p,
-        Some(Err(message)) => {
-            return Err(ApiError::Internal { message });
-        }
-        None => {
-            if !view.state.is_terminal() {
-                return Err(ApiError::ResultNotFound {
-                    id,
-                    name: "preview.png".into(),
-                });
-            }
-            state.runs().run_dir(&id).join("depth.png")
-        }
+    load_view(&state, &id)?;
+    let png = |bytes: Bytes| ([(header::CONTENT_TYPE, "image/png")], bytes).into_response();
+    let nothing_yet = |id: String| ApiError::ResultNotFound {
+        id,
+        name: "preview.png".into(),
     };
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response()),
-        Err(_) => Err(ApiError::ResultNotFound {
-            id,
-            name: "preview.png".into(),
-        }),
+    match state.runs().preview(&id).await {
+        LivePreview::Png(bytes) => return Ok(png(bytes)),
+        LivePreview::NoDataYet => return Err(nothing_yet(id)),
+        LivePreview::Failed(message) => return Err(ApiError::Internal { message }),
+        LivePreview::NotActive => {}
+    }
+    // Not active: read the state now (it may have ended since the lookup above). A run leaves
+    // the active slot only after it is recorded ended with its results written.
+    let view = load_view(&state, &id)?;
+    if !view.state.is_terminal() {
+        return Err(nothing_yet(id));
+    }
+    match tokio::fs::read(state.runs().run_dir(&id).join("depth.png")).await {
+        Ok(bytes) => Ok(png(Bytes::from(bytes))),
+        Err(_) => Err(nothing_yet(id)),
     }
 }
 

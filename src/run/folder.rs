@@ -70,6 +70,19 @@ pub fn write_preview(
     patterns: &PatternSet,
     histograms: &HistogramSet,
 ) -> Result<()> {
+    let png = preview_png(prepared, patterns, histograms)?;
+    let tmp = path.with_extension("png.tmp");
+    std::fs::write(&tmp, png).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+/// The preview of [`write_preview`] as PNG bytes in memory (what the daemon serves while a run
+/// is going, so no request ever reads a file another request is replacing).
+pub fn preview_png(
+    prepared: &PreparedRun,
+    patterns: &PatternSet,
+    histograms: &HistogramSet,
+) -> Result<Vec<u8>> {
     let spec = &prepared.spec;
     let settings = recon_settings(&prepared.layout, prepared.response(), spec, spec.method);
     let results = reconstruct(&settings, patterns, histograms);
@@ -86,9 +99,7 @@ pub fn write_preview(
         })
         .collect();
     let depth = depth_map(&images, n);
-    let tmp = path.with_extension("png.tmp");
-    render::write_depth(&tmp, &depth, n)?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    render::encode_depth_png(&depth, n)
 }
 
 /// Writes `patterns.npy`, `histograms.npy` and `saturated.npy` from the run's chunk file (what a
