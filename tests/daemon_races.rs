@@ -54,8 +54,11 @@ async fn concurrent_previews_during_a_run_are_all_pngs_or_a_documented_404() {
                     .to_owned();
                 let body = r.bytes().await.expect("body");
                 let note = if status == 200 {
-                    assert_eq!(&body[1..4], b"PNG", "a 200 preview is a PNG");
-                    String::new()
+                    if body.get(1..4) == Some(b"PNG".as_slice()) {
+                        String::new()
+                    } else {
+                        format!("a 200 that is not a PNG ({} bytes)", body.len())
+                    }
                 } else {
                     String::from_utf8_lossy(&body).into_owned()
                 };
@@ -71,26 +74,47 @@ async fn concurrent_previews_during_a_run_are_all_pngs_or_a_documented_404() {
             }
         }));
     }
-    let mut by_status: BTreeMap<u16, usize> = BTreeMap::new();
-    let mut total = 0;
+    let mut answers = Vec::new();
     for t in tasks {
-        for (status, ct, note) in t.await.expect("client task") {
-            total += 1;
-            *by_status.entry(status).or_default() += 1;
-            match status {
-                200 => assert_eq!(ct, "image/png"),
-                // Before the first histogram is stored there is nothing to show.
-                404 => {
-                    assert_eq!(ct, "application/problem+json");
-                    assert!(note.contains("result-not-found"), "{note}");
-                }
-                _ => panic!("preview answered {status}: {note}"),
+        let seen = t.await.expect("client task");
+        // Nothing to show happens only before the first histogram: never after a preview.
+        if let Some(first_png) = seen.iter().position(|(s, _, _)| *s == 200) {
+            assert!(
+                seen[first_png..].iter().all(|(s, _, _)| *s != 404),
+                "a 404 after a preview was shown"
+            );
+        }
+        answers.extend(seen);
+    }
+    let mut by_status: BTreeMap<String, usize> = BTreeMap::new();
+    for (status, _, note) in &answers {
+        let class = if *status == 200 && !note.is_empty() {
+            "200-not-png".to_owned()
+        } else {
+            status.to_string()
+        };
+        *by_status.entry(class).or_default() += 1;
+    }
+    eprintln!(
+        "{} preview requests from {clients} clients: {by_status:?}",
+        answers.len()
+    );
+    for (status, ct, note) in answers {
+        match status {
+            200 => {
+                assert_eq!(ct, "image/png");
+                assert!(note.is_empty(), "{note}");
             }
+            // Before the first histogram is stored there is nothing to show.
+            404 => {
+                assert_eq!(ct, "application/problem+json");
+                assert!(note.contains("result-not-found"), "{note}");
+            }
+            _ => panic!("preview answered {status}: {note}"),
         }
     }
-    eprintln!("{total} preview requests from {clients} clients: {by_status:?}");
     assert!(
-        by_status.get(&200).copied().unwrap_or(0) > clients,
+        by_status.get("200").copied().unwrap_or(0) > clients,
         "{by_status:?}"
     );
     let run = d.wait_end(&id).await;
@@ -211,8 +235,6 @@ async fn when_safety_stop_answers_the_run_has_ended_everywhere_and_a_new_run_is_
         let report: Value = r.json().await.expect("JSON");
         assert_eq!(report["stopped_run"], id.as_str(), "{report}");
         assert_eq!(report["laser_disarmed"], true, "{report}");
-        assert_eq!(report["run_state"], "failed", "{report}");
-        assert!(report["unsafe_latched"].is_null(), "{report}");
         // Right after the answer: ended in the API, with the reason.
         let run = d.get_json(&format!("/v1/runs/{id}")).await;
         assert_eq!(run["state"], "failed", "round {round}: {run}");
@@ -224,6 +246,8 @@ async fn when_safety_stop_answers_the_run_has_ended_everywhere_and_a_new_run_is_
             "{run}"
         );
         assert!(run["summary"]["patterns_completed"].as_u64().unwrap_or(0) >= 20);
+        assert_eq!(report["run_state"], "failed", "{report}");
+        assert!(report["unsafe_latched"].is_null(), "{report}");
         // ... in /metrics ...
         let after = d.get("/metrics").await.text().await.expect("metrics");
         assert_eq!(
