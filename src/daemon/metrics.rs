@@ -65,6 +65,9 @@ pub struct Metrics {
     pub make_safe_total: Counter,
     /// Runs deleted since the daemon started, by reason (`r3dcgi_runs_deleted_total`).
     pub runs_deleted: Family<ReasonLabel, Counter>,
+    /// 1 while the daemon is latched unsafe (a make-safe could not confirm the laser disarmed),
+    /// else 0.
+    pub safety_unsafe: Gauge,
 }
 
 fn latency_histogram() -> Histogram {
@@ -84,6 +87,7 @@ impl Default for Metrics {
         );
         let make_safe_total = Counter::default();
         let runs_deleted = Family::<ReasonLabel, Counter>::default();
+        let safety_unsafe = Gauge::default();
         registry.register("runs", "Runs in the catalogue by state", runs.clone());
         registry.register(
             "runs_finished",
@@ -115,6 +119,11 @@ impl Default for Metrics {
             "Runs deleted since the daemon started, by reason (request or retention)",
             runs_deleted.clone(),
         );
+        registry.register(
+            "safety_unsafe",
+            "1 while latched unsafe: a make-safe could not confirm the laser disarmed (cleared by POST /v1/safety/acknowledge)",
+            safety_unsafe.clone(),
+        );
         Self {
             registry,
             runs,
@@ -124,6 +133,7 @@ impl Default for Metrics {
             request_seconds,
             make_safe_total,
             runs_deleted,
+            safety_unsafe,
         }
     }
 }
