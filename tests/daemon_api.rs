@@ -666,7 +666,7 @@ fn config_errors_name_the_field() {
     );
     assert_eq!(invalid_field("max_body_bytes = 0\n"), "max_body_bytes");
     assert_eq!(
-        invalid_field("[auth]\ntokens = [\"long-enough-token-1\", \"short\"]\n"),
+        invalid_field("[auth]\ntokens = [\"long-enough-token-12\", \"short\"]\n"),
         "auth.tokens[1]"
     );
     assert_eq!(
@@ -709,4 +709,141 @@ fn unknown_keys_and_bad_values_are_parse_errors_that_quote_the_key() {
     let e = Config::from_file(Path::new("/nonexistent/r3dcgi.toml")).expect_err("missing");
     assert_eq!(e.kind(), "config-read");
     assert!(e.to_string().contains("/nonexistent/r3dcgi.toml"));
+}
+
+#[tokio::test]
+async fn health_answers_200_whatever_the_authorization_header_says() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let state = AppState::open(config(dir.path())).expect("state");
+    for value in [
+        "Bearer wrong-token-0123456789".to_owned(),
+        "Basic dXNlcjpwYXNz".to_owned(),
+        "Bearer".to_owned(),
+        format!("Bearer {TOKEN}"),
+    ] {
+        let req = Request::builder()
+            .uri("/v1/health")
+            .header(header::AUTHORIZATION, value.clone())
+            .body(Body::empty())
+            .expect("request");
+        let r = send_to(state.clone(), req).await;
+        assert_eq!(r.status, StatusCode::OK, "{value}");
+        assert_eq!(r.json()["status"], "ok");
+    }
+    // The other public path still tells a client that its token is wrong.
+    let r = send_to(
+        state,
+        get("/v1/openapi.json", Some("wrong-token-0123456789")),
+    )
+    .await;
+    r.assert_problem(401, "unauthorized");
+}
+
+#[tokio::test]
+async fn refused_requests_are_counted_in_metrics_by_status() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let state = AppState::open(config(dir.path())).expect("state");
+    for _ in 0..3 {
+        send_to(state.clone(), get("/v1/devices", None))
+            .await
+            .assert_problem(401, "unauthorized");
+    }
+    send_to(
+        state.clone(),
+        get("/v1/runs", Some("wrong-token-0123456789")),
+    )
+    .await
+    .assert_problem(401, "unauthorized");
+    // Health with a wrong token is not a refusal.
+    let ok = send_to(
+        state.clone(),
+        get("/v1/health", Some("wrong-token-0123456789")),
+    )
+    .await;
+    assert_eq!(ok.status, StatusCode::OK);
+    let r = send_to(state, get("/metrics", Some(TOKEN))).await;
+    assert_eq!(r.status, StatusCode::OK);
+    let text = String::from_utf8_lossy(&r.body).into_owned();
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("r3dcgi_auth_failures_total{status=\"401\"}"))
+        .unwrap_or_else(|| panic!("no 401 counter in {text}"));
+    let count: f64 = line
+        .rsplit(' ')
+        .next()
+        .and_then(|v| v.parse().ok())
+        .expect("a number");
+    assert_eq!(count, 4.0, "{line}");
+}
+
+#[test]
+fn weak_tokens_are_refused_naming_the_rule() {
+    use r3dcgi::daemon::config::token_weakness;
+    // Long enough, varied enough: the tokens the tests and the docs use.
+    for good in [
+        TOKEN,
+        "e2e-token-0123456789abcdef",
+        "calibration-token-0123456789",
+        "file-token-0123456789",
+        // `openssl rand -hex 32`: two kinds of character, but 64 of them.
+        "3f9a1c0e7b2d4a6f8e1c3b5d7f9a0c2e4b6d8f1a3c5e7b9d0f2a4c6e8b1d3f5a",
+    ] {
+        assert_eq!(token_weakness(good), None, "{good}");
+    }
+    for (weak, rule) in [
+        ("aaaaaaaaaaaaaaaa", "at least 20 characters"),
+        ("Xk7-pQ2_mZ9!rT4#", "at least 20 characters"),
+        (
+            "aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa",
+            "different characters",
+        ),
+        ("aA1!aA1!aA1!aA1!aA1!aA1!", "different characters"),
+        ("abcdefghijklmnopqrstuvwx", "kinds of character"),
+        ("abcdefghij0123456789", "kinds of character"),
+    ] {
+        let why = token_weakness(weak).unwrap_or_else(|| panic!("{weak} accepted"));
+        assert!(why.contains(rule), "{weak}: {why}");
+        assert!(!why.contains(weak), "the message quotes the token: {why}");
+    }
+    // At config load the error names the key.
+    assert_eq!(
+        invalid_field("[auth]\ntokens = [\"aaaaaaaaaaaaaaaaaaaaaaaa\"]\n"),
+        "auth.tokens[0]"
+    );
+    let e = Config::resolve(None, Overrides::default(), Some("a".repeat(16))).expect_err("weak");
+    assert!(
+        matches!(&e, ConfigError::Invalid { field, .. } if field == TOKEN_ENV_VAR),
+        "{e}"
+    );
+}
+
+#[test]
+fn the_server_section_is_read_and_checked() {
+    let text = "[server]\nheader_read_timeout_s = 20\nrequest_timeout_s = 120\nidle_timeout_s = 15\nmax_connections = 200\nunix_socket = \"/run/r3dcgi/api.sock\"\n";
+    let c = Config::from_toml_str(text, "t.toml").expect("parses");
+    c.validate().expect("valid");
+    assert_eq!(c.server.header_read_timeout_s, 20);
+    assert_eq!(c.server.request_timeout_s, 120);
+    assert_eq!(c.server.idle_timeout_s, 15);
+    assert_eq!(c.server.max_connections, 200);
+    assert_eq!(
+        c.server.unix_socket.as_deref(),
+        Some(Path::new("/run/r3dcgi/api.sock"))
+    );
+    for (text, field) in [
+        (
+            "[server]\nheader_read_timeout_s = 0\n",
+            "server.header_read_timeout_s",
+        ),
+        (
+            "[server]\nrequest_timeout_s = 0\n",
+            "server.request_timeout_s",
+        ),
+        ("[server]\nidle_timeout_s = 0\n", "server.idle_timeout_s"),
+        ("[server]\nidle_timeout_s = 11\n", "server.idle_timeout_s"),
+        ("[server]\nmax_connections = 0\n", "server.max_connections"),
+        ("[server]\nunix_socket = \"\"\n", "server.unix_socket"),
+    ] {
+        assert_eq!(invalid_field(text), field, "{text}");
+    }
 }

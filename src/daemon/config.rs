@@ -27,7 +27,17 @@ pub const DEFAULT_MAX_BODY_BYTES: usize = 1 << 20;
 pub const MAX_MAX_BODY_BYTES: usize = 64 << 20;
 
 /// Shortest accepted access token: shorter ones can be guessed over the network.
-pub const MIN_TOKEN_LEN: usize = 16;
+pub const MIN_TOKEN_LEN: usize = 20;
+
+/// Kinds of character (lowercase, uppercase, digits, symbols) a token needs at least.
+pub const MIN_TOKEN_CLASSES: usize = 3;
+
+/// From this length a token of two kinds of character is accepted, so the `openssl rand -hex
+/// 32` tokens the example config recommends (64 hex digits, 256 bits) qualify.
+pub const LONG_TOKEN_LEN: usize = 32;
+
+/// Different characters a token needs at least: rules out `aaaa…` and short repeated cycles.
+pub const MIN_TOKEN_DISTINCT: usize = 8;
 
 /// Name of the environment variable that adds one access token.
 pub const TOKEN_ENV_VAR: &str = "R3DCGI_TOKEN";
@@ -152,6 +162,146 @@ pub struct AuthConfig {
     /// Let read endpoints answer without a token; only allowed on a loopback bind, where every
     /// client is already a local user.
     pub open_reads: bool,
+}
+
+/// Connections: how long a client may take and how many may be open at once (`[server]`).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Seconds from when the daemon starts waiting for a request on a connection (it was just
+    /// opened, or the previous response was sent) until the request's whole header has arrived;
+    /// then the connection is closed (slow-loris clients).
+    pub header_read_timeout_s: u64,
+    /// Seconds a request may take from its header to its response head (reading the body
+    /// included); then it is answered 408. Event streams are exempt.
+    pub request_timeout_s: u64,
+    /// Seconds a connection may stay open with no request in progress and no byte received;
+    /// then it is closed.
+    pub idle_timeout_s: u64,
+    /// Most connections open at once (TCP and Unix socket together). At the cap the oldest idle
+    /// connection is closed to make room, so SAFETY STOP and probes still get in.
+    pub max_connections: usize,
+    /// A Unix socket to serve the same API on as well, e.g. for local safety tools; removed and
+    /// re-created at start, removed at shutdown.
+    pub unix_socket: Option<PathBuf>,
+}
+
+/// Longest timeout the `[server]` keys accept, seconds (a day): beyond it a "timeout" protects
+/// nothing.
+pub const MAX_TIMEOUT_S: u64 = 86_400;
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            header_read_timeout_s: 10,
+            request_timeout_s: 60,
+            idle_timeout_s: 5,
+            max_connections: 512,
+            unix_socket: None,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// The header-read timeout.
+    pub fn header_read_timeout(&self) -> Duration {
+        Duration::from_secs(self.header_read_timeout_s)
+    }
+
+    /// The request timeout.
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_secs(self.request_timeout_s)
+    }
+
+    /// The idle timeout.
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_secs(self.idle_timeout_s)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        for (key, v) in [
+            ("server.header_read_timeout_s", self.header_read_timeout_s),
+            ("server.request_timeout_s", self.request_timeout_s),
+            ("server.idle_timeout_s", self.idle_timeout_s),
+        ] {
+            if !(1..=MAX_TIMEOUT_S).contains(&v) {
+                return Err(ConfigError::invalid(
+                    key,
+                    format!("must be 1 ..= {MAX_TIMEOUT_S} seconds, not {v}"),
+                ));
+            }
+        }
+        // hyper's header timer starts when the daemon begins waiting for a request, so it also
+        // bounds how long a kept-alive connection may sit idle: an idle timeout above it would
+        // never be reached and would only mislead.
+        if self.idle_timeout_s > self.header_read_timeout_s {
+            return Err(ConfigError::invalid(
+                "server.idle_timeout_s",
+                format!(
+                    "must not exceed server.header_read_timeout_s ({} s): the header-read timer also runs while a connection waits idle",
+                    self.header_read_timeout_s
+                ),
+            ));
+        }
+        if !(1..=MAX_CONNECTIONS).contains(&self.max_connections) {
+            return Err(ConfigError::invalid(
+                "server.max_connections",
+                format!("must be 1 ..= {MAX_CONNECTIONS}"),
+            ));
+        }
+        if let Some(p) = &self.unix_socket {
+            if p.as_os_str().is_empty() {
+                return Err(ConfigError::invalid(
+                    "server.unix_socket",
+                    "must not be empty",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Largest `server.max_connections`: far beyond what a rig's clients need, and below any
+/// sensible file limit.
+pub const MAX_CONNECTIONS: usize = 65_536;
+
+/// Why a token is too weak, as a rule an operator can act on; never quotes the token.
+pub fn token_weakness(token: &str) -> Option<String> {
+    let len = token.chars().count();
+    if len < MIN_TOKEN_LEN {
+        return Some(format!(
+            "too weak: a token must be at least {MIN_TOKEN_LEN} characters (this one has {len}); generate one with `openssl rand -hex 32`"
+        ));
+    }
+    let mut distinct: Vec<char> = token.chars().collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    if distinct.len() < MIN_TOKEN_DISTINCT {
+        return Some(format!(
+            "too weak: a token must use at least {MIN_TOKEN_DISTINCT} different characters (this one uses {})",
+            distinct.len()
+        ));
+    }
+    let classes = [
+        token.chars().any(|c| c.is_ascii_lowercase()),
+        token.chars().any(|c| c.is_ascii_uppercase()),
+        token.chars().any(|c| c.is_ascii_digit()),
+        token.chars().any(|c| c.is_ascii_punctuation()),
+    ]
+    .iter()
+    .filter(|b| **b)
+    .count();
+    let needed = if len >= LONG_TOKEN_LEN {
+        2
+    } else {
+        MIN_TOKEN_CLASSES
+    };
+    if classes < needed {
+        return Some(format!(
+            "too weak: a token must mix at least {MIN_TOKEN_CLASSES} kinds of character (lowercase, uppercase, digits, symbols), or 2 kinds from {LONG_TOKEN_LEN} characters on; this one has {classes}"
+        ));
+    }
+    None
 }
 
 /// The interlock: emission happens only while a run is active and both of these permit it.
@@ -399,6 +549,8 @@ pub struct Config {
     pub safety: SafetyConfig,
     /// Real-device selectors (the `hardware` backend).
     pub devices: DevicesConfig,
+    /// Connection timeouts and limits.
+    pub server: ServerConfig,
     /// Whether simulated devices run as fast as the CPU allows or take the real devices' time.
     pub sim_timing: SimTiming,
     /// Which calibration runs use by default, and how old one may be.
@@ -421,6 +573,7 @@ impl Default for Config {
             auth: AuthConfig::default(),
             safety: SafetyConfig::default(),
             devices: DevicesConfig::default(),
+            server: ServerConfig::default(),
             sim_timing: SimTiming::Fast,
             calibration: Default::default(),
             instrument: Instrument::default(),
@@ -474,6 +627,15 @@ impl Config {
         if let Some(t) = env_token {
             // An exported but empty variable means "no token", not an empty token.
             if !t.is_empty() {
+                if t.bytes().any(|b| !b.is_ascii_graphic()) {
+                    return Err(ConfigError::invalid(
+                        TOKEN_ENV_VAR,
+                        "tokens must be printable ASCII without spaces",
+                    ));
+                }
+                if let Some(why) = token_weakness(&t) {
+                    return Err(ConfigError::invalid(TOKEN_ENV_VAR, why));
+                }
                 config.auth.tokens.push(Token::new(t));
             }
         }
@@ -556,19 +718,17 @@ impl Config {
             ));
         }
         for (i, t) in self.auth.tokens.iter().enumerate() {
-            if t.as_bytes().len() < MIN_TOKEN_LEN {
-                return Err(ConfigError::invalid(
-                    format!("auth.tokens[{i}]"),
-                    format!("tokens must be at least {MIN_TOKEN_LEN} characters"),
-                ));
-            }
             if t.as_bytes().iter().any(|b| !b.is_ascii_graphic()) {
                 return Err(ConfigError::invalid(
                     format!("auth.tokens[{i}]"),
                     "tokens must be printable ASCII without spaces",
                 ));
             }
+            if let Some(why) = token_weakness(&t.0) {
+                return Err(ConfigError::invalid(format!("auth.tokens[{i}]"), why));
+            }
         }
+        self.server.validate()?;
         if self.backend == BackendChoice::Hardware {
             for (role, sel) in [
                 ("dmd", &self.devices.dmd),

@@ -40,6 +40,21 @@ pub struct RequestLabel {
     pub status: String,
 }
 
+/// Label of an authentication failure: the status answered (`401` or `403`).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct AuthStatusLabel {
+    /// The status code.
+    pub status: String,
+}
+
+/// Label of a connection the daemon closed itself.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct CloseReasonLabel {
+    /// `evicted` (oldest idle one, to make room at the cap), `idle-timeout`, or `over-capacity`
+    /// (the cap and its reserve were full of busy connections).
+    pub reason: String,
+}
+
 /// The daemon's metrics and the registry they are exposed from.
 #[derive(Debug)]
 pub struct Metrics {
@@ -56,6 +71,12 @@ pub struct Metrics {
     pub request_seconds: Family<RequestLabel, Histogram>,
     /// Safety stops and make-safes performed.
     pub make_safe_total: Counter,
+    /// Requests refused 401 or 403, by status.
+    pub auth_failures: Family<AuthStatusLabel, Counter>,
+    /// Connections open now (TCP and Unix socket).
+    pub connections_open: Gauge,
+    /// Connections the daemon closed itself, by reason.
+    pub connections_closed: Family<CloseReasonLabel, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -100,8 +121,29 @@ impl Default for Metrics {
             "Make-safe operations performed (end of run, stops, shutdown)",
             make_safe_total.clone(),
         );
+        let auth_failures = Family::<AuthStatusLabel, Counter>::default();
+        registry.register(
+            "auth_failures",
+            "Requests refused for a missing or invalid token (401) or forbidden (403), by status",
+            auth_failures.clone(),
+        );
+        let connections_open = Gauge::default();
+        registry.register(
+            "connections_open",
+            "Client connections open now (TCP and Unix socket)",
+            connections_open.clone(),
+        );
+        let connections_closed = Family::<CloseReasonLabel, Counter>::default();
+        registry.register(
+            "connections_closed",
+            "Connections the daemon closed itself: evicted at the cap, idle timeout, over capacity",
+            connections_closed.clone(),
+        );
         Self {
             registry,
+            auth_failures,
+            connections_open,
+            connections_closed,
             runs,
             runs_finished,
             patterns_acquired,
@@ -119,6 +161,24 @@ impl Metrics {
             .get_or_create(&DeviceErrorLabel {
                 device: device.to_owned(),
                 kind: kind.to_owned(),
+            })
+            .inc();
+    }
+
+    /// Counts one request refused with `status` (401 or 403).
+    pub fn auth_failure(&self, status: u16) {
+        self.auth_failures
+            .get_or_create(&AuthStatusLabel {
+                status: status.to_string(),
+            })
+            .inc();
+    }
+
+    /// Counts one connection the daemon closed for `reason`.
+    pub fn connection_closed(&self, reason: &str) {
+        self.connections_closed
+            .get_or_create(&CloseReasonLabel {
+                reason: reason.to_owned(),
             })
             .inc();
     }

@@ -9,6 +9,7 @@ pub mod api;
 pub mod auth;
 pub mod calibrations_api;
 pub mod config;
+pub mod conn;
 pub mod events;
 pub mod hardware;
 pub mod metrics;
@@ -40,6 +41,7 @@ struct Inner {
     started: Instant,
     runs: runs::RunManager,
     metrics: Arc<metrics::Metrics>,
+    auth_log: auth::FailureLog,
 }
 
 impl AppState {
@@ -62,6 +64,7 @@ impl AppState {
             path: config.data_dir.display().to_string(),
             message: e.to_string(),
         })?;
+        check_writable(&config.data_dir)?;
         // The real devices have one owner: a second daemon, or `r3dcgi acquire`, is refused.
         let rig_lock = if config.backend == BackendChoice::Hardware {
             Some(
@@ -88,6 +91,7 @@ impl AppState {
                 started: Instant::now(),
                 runs,
                 metrics,
+                auth_log: auth::FailureLog::default(),
             }),
         })
     }
@@ -102,6 +106,11 @@ impl AppState {
         &self.inner.metrics
     }
 
+    /// The rate limit of the refused-request log.
+    pub fn auth_log(&self) -> &auth::FailureLog {
+        &self.inner.auth_log
+    }
+
     /// The config the daemon runs with.
     pub fn config(&self) -> &Config {
         &self.inner.config
@@ -110,6 +119,29 @@ impl AppState {
     /// Seconds since the state was created (the daemon's uptime).
     pub fn uptime_s(&self) -> f64 {
         self.inner.started.elapsed().as_secs_f64()
+    }
+}
+
+/// Refuses a data directory this process cannot create files in, naming it, before the
+/// catalogue would fail with SQLite's bare "unable to open database file".
+fn check_writable(dir: &std::path::Path) -> Result<(), DaemonError> {
+    let probe = dir.join(format!(".write-probe-{}", std::process::id()));
+    let created = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .open(&probe);
+    match created {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(DaemonError::DataDir {
+            path: dir.display().to_string(),
+            message: format!(
+                "is not writable ({e}); runs and the catalogue are stored there: give the daemon's user write access or choose another data_dir"
+            ),
+        }),
     }
 }
 
@@ -141,6 +173,18 @@ pub enum DaemonError {
         /// What went wrong.
         message: String,
     },
+    /// The soft file limit leaves too little room for `server.max_connections`.
+    #[error("the file limit (RLIMIT_NOFILE) is {soft} descriptors (hard limit {}), below the {needed} that server.max_connections = {max_connections} needs with its reserve and headroom: raise LimitNOFILE= (systemd) or `ulimit -n`, or lower server.max_connections", hard.map_or("unlimited".to_owned(), |h| h.to_string()))]
+    FileLimit {
+        /// The soft limit.
+        soft: u64,
+        /// The hard limit (`None`: unlimited).
+        hard: Option<u64>,
+        /// Descriptors needed.
+        needed: u64,
+        /// The configured cap.
+        max_connections: usize,
+    },
     /// The server failed while running.
     #[error("server error: {message}")]
     Serve {
@@ -157,6 +201,7 @@ impl DaemonError {
             DaemonError::DataDir { .. } => "data-dir",
             DaemonError::RigBusy { .. } => "rig-busy",
             DaemonError::Bind { .. } => "bind",
+            DaemonError::FileLimit { .. } => "file-limit",
             DaemonError::Serve { .. } => "serve",
         }
     }
@@ -182,6 +227,11 @@ pub async fn serve(
     serve_listener(listener, state, shutdown).await
 }
 
+/// Whether a listen address keeps traffic on this machine.
+fn is_local(addr: &std::net::SocketAddr) -> bool {
+    addr.ip().is_loopback()
+}
+
 /// Serves on an already bound listener (tests bind port 0) until `shutdown` completes; requests
 /// in flight are finished first.
 pub async fn serve_listener(
@@ -205,21 +255,50 @@ pub async fn serve_listener(
     if config.auth.tokens.is_empty() && !config.auth.open_reads {
         tracing::warn!("no access token configured: every request except /v1/health and /v1/openapi.json will be refused (set auth.tokens or R3DCGI_TOKEN)");
     }
-    // On the shutdown signal: stop the active run and make the rig safe first, then let the
-    // server finish the requests in flight (event streams end when the manager shuts down).
-    let manager = state.runs().clone();
-    let stopping = async move {
-        shutdown.await;
-        manager.shutdown().await;
+    if let Ok(local) = listener.local_addr() {
+        if !is_local(&local) {
+            tracing::warn!(
+                %addr,
+                tokens = config.auth.tokens.len(),
+                "serving plain HTTP on a non-loopback address: bearer tokens and run data cross the network unencrypted; bind to loopback and put a TLS reverse proxy in front"
+            );
+        }
+    }
+    #[cfg(unix)]
+    let unix = match &config.server.unix_socket {
+        Some(path) => {
+            let socket = conn::UnixSocket::bind(path)?;
+            tracing::info!(path = %path.display(), "also serving on a Unix socket");
+            Some(socket)
+        }
+        None => None,
     };
-    let result = axum::serve(listener, router(state.clone()))
-        .with_graceful_shutdown(stopping)
-        .await
-        .map_err(|e| DaemonError::Serve {
-            message: e.to_string(),
-        });
-    // Whatever ended the server (an error included), the rig ends safe; make-safe is idempotent.
-    state.runs().shutdown().await;
+    // On the shutdown signal: stop the active run and make the rig safe first, then let the
+    // connections finish (event streams end with their run's final state).
+    let manager = state.runs().clone();
+    let made_safe = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stopping = {
+        let made_safe = made_safe.clone();
+        async move {
+            shutdown.await;
+            manager.shutdown().await;
+            made_safe.store(true, std::sync::atomic::Ordering::Release);
+        }
+    };
+    let result = conn::serve(
+        listener,
+        #[cfg(unix)]
+        unix,
+        &state,
+        router(state.clone()),
+        stopping,
+    )
+    .await;
+    // Whatever ended the server (an error included), the rig ends safe; if the shutdown path
+    // already made it safe, that is not done (and logged) twice.
+    if !made_safe.load(std::sync::atomic::Ordering::Acquire) {
+        state.runs().shutdown().await;
+    }
     result?;
     tracing::info!("r3dcgi daemon stopped");
     Ok(())

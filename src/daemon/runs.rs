@@ -1140,7 +1140,8 @@ fn state_of(status: RunStatus) -> RunState {
     }
 }
 
-fn state_payload(view: &RunView) -> serde_json::Value {
+/// The data of a `state` event.
+pub(crate) fn state_payload(view: &RunView) -> serde_json::Value {
     serde_json::json!({
         "id": view.id,
         "state": view.state,

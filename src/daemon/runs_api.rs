@@ -537,7 +537,10 @@ pub async fn run_events(
                 },
                 () = async {
                     let _ = shutdown.wait_for(|s| *s).await;
-                } => return,
+                } => {
+                    finish_stream_at_shutdown(&mut live, &tx, &manager, &id, last_id).await;
+                    return;
+                }
                 () = tx.closed() => return,
             }
         }
@@ -546,6 +549,44 @@ pub async fn run_events(
     Ok(Sse::new(stream)
         .keep_alive(KeepAlive::new().interval(SSE_KEEP_ALIVE))
         .into_response())
+}
+
+/// How long a follower waits at shutdown for its run's final `state` event before sending the
+/// catalogue's view instead: longer than shutdown waits for the run to stop.
+const SSE_SHUTDOWN_WAIT: std::time::Duration =
+    super::runs::SHUTDOWN_WAIT.saturating_add(std::time::Duration::from_secs(5));
+
+/// At shutdown a follower still learns how its run ended: the live events up to the terminal
+/// `state` one (shutdown is interrupting the run), or, if none comes in time, one `state` event
+/// with the run as the catalogue has it. Then the stream closes.
+async fn finish_stream_at_shutdown(
+    live: &mut tokio::sync::broadcast::Receiver<RunEvent>,
+    tx: &tokio::sync::mpsc::Sender<Result<Event, Infallible>>,
+    manager: &super::runs::RunManager,
+    id: &str,
+    last_id: u64,
+) {
+    let deadline = tokio::time::Instant::now() + SSE_SHUTDOWN_WAIT;
+    loop {
+        match tokio::time::timeout_at(deadline, live.recv()).await {
+            Ok(Ok(e)) => {
+                if e.id <= last_id {
+                    continue;
+                }
+                if tx.send(Ok(sse_event(&e))).await.is_err() || e.terminal {
+                    return;
+                }
+            }
+            Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => continue,
+            Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) | Err(_) => break,
+        }
+    }
+    if let Ok(Some(view)) = manager.view(id) {
+        let data = super::runs::state_payload(&view);
+        let _ = tx
+            .send(Ok(Event::default().event("state").data(data.to_string())))
+            .await;
+    }
 }
 
 /// Result file names and their content types.
