@@ -231,10 +231,12 @@ async fn with_1100_held_connections_safety_stop_health_and_ready_answer_within_a
     );
     let metrics = send(c.get(format!("{base}/metrics")).bearer_auth(TOKEN)).await;
     let metrics = metrics.text().await.expect("metrics");
-    assert!(
-        metrics.contains("r3dcgi_connections_closed_total{reason=\"evicted\"}"),
-        "{metrics}"
-    );
+    let evicted: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("r3dcgi_connections_closed_total{reason=\"evicted\"} "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no eviction counter in {metrics}"));
+    assert!(evicted >= (HELD - cap) as f64, "{evicted} evicted");
     drop(held);
 }
 

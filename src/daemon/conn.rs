@@ -2,8 +2,9 @@
 //! may take and how many may be open at once, and draining them at shutdown.
 //!
 //! Each accepted connection is served by hyper's HTTP/1 connection with its header-read timeout
-//! (`server.header_read_timeout_s`); requests other than event streams run under tower-http's
-//! timeout (`server.request_timeout_s`, answered 408); a watchdog closes a connection that has
+//! (`server.header_read_timeout_s`); requests run under tower-http's timeout
+//! (`server.request_timeout_s`, answered 408) except those with their own bound
+//! ([`is_exempt_from_request_timeout`]); a watchdog closes a connection that has
 //! neither a request in progress nor a byte received for `server.idle_timeout_s`.
 //!
 //! The cap (`server.max_connections`) is kept well below the file limit, so the daemon never
@@ -62,8 +63,16 @@ pub fn is_priority(method: &Method, path: &str) -> bool {
     }
 }
 
-/// Whether a request opens an event stream, which lasts as long as its run and so is exempt
-/// from the request timeout.
+/// Whether a request is exempt from `server.request_timeout_s` because it has its own bound and
+/// cutting it short would do harm: an event stream lasts as long as its run; SAFETY STOP waits
+/// (at most 10 s) for the rig to be safe, and dropping it could cut its direct make-safe short;
+/// a calibration runs its whole sequence within its own deadline (up to an hour).
+pub fn is_exempt_from_request_timeout(method: &Method, path: &str) -> bool {
+    is_event_stream(path)
+        || (method == Method::POST && matches!(path, "/v1/safety/stop" | "/v1/calibrations"))
+}
+
+/// Whether a request opens an event stream (`GET /v1/runs/{id}/events`).
 pub fn is_event_stream(path: &str) -> bool {
     path.strip_prefix("/v1/runs/")
         .and_then(|rest| rest.strip_suffix("/events"))
@@ -378,7 +387,7 @@ async fn handle(
         r.headers_mut()
             .insert(header::CONNECTION, HeaderValue::from_static("close"));
         r
-    } else if is_event_stream(&path) {
+    } else if is_exempt_from_request_timeout(req.method(), &path) {
         match shared.router.clone().oneshot(req).await {
             Ok(r) => r,
             Err(never) => match never {},
@@ -678,6 +687,19 @@ mod tests {
         assert!(!is_event_stream("/v1/runs//events"));
         assert!(!is_event_stream("/v1/runs/a/b/events"));
         assert!(!is_event_stream("/v1/runs/run-1/summary.json"));
+        assert!(is_exempt_from_request_timeout(
+            &Method::POST,
+            "/v1/safety/stop"
+        ));
+        assert!(is_exempt_from_request_timeout(
+            &Method::POST,
+            "/v1/calibrations"
+        ));
+        assert!(!is_exempt_from_request_timeout(
+            &Method::GET,
+            "/v1/calibrations"
+        ));
+        assert!(!is_exempt_from_request_timeout(&Method::POST, "/v1/runs"));
     }
 
     fn registry(cap: usize) -> Registry {

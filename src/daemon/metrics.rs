@@ -139,6 +139,17 @@ impl Default for Metrics {
             "Connections the daemon closed itself: evicted at the cap, idle timeout, over capacity",
             connections_closed.clone(),
         );
+        // Every series exists from the start at 0, so an alert on its rate sees the first event.
+        for status in ["401", "403"] {
+            let _ = auth_failures.get_or_create(&AuthStatusLabel {
+                status: status.to_owned(),
+            });
+        }
+        for reason in ["evicted", "idle-timeout", "over-capacity"] {
+            let _ = connections_closed.get_or_create(&CloseReasonLabel {
+                reason: reason.to_owned(),
+            });
+        }
         Self {
             registry,
             auth_failures,
