@@ -47,6 +47,21 @@ pub struct ReasonLabel {
     pub reason: String,
 }
 
+/// Label of an authentication failure: the status answered (`401` or `403`).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct AuthStatusLabel {
+    /// The status code.
+    pub status: String,
+}
+
+/// Label of a connection the daemon closed itself.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct CloseReasonLabel {
+    /// `evicted` (oldest idle one, to make room at the cap), `idle-timeout`, or `over-capacity`
+    /// (the cap and its reserve were full of busy connections).
+    pub reason: String,
+}
+
 /// The daemon's metrics and the registry they are exposed from.
 #[derive(Debug)]
 pub struct Metrics {
@@ -68,6 +83,12 @@ pub struct Metrics {
     /// 1 while the daemon is latched unsafe (a make-safe could not confirm the laser disarmed),
     /// else 0.
     pub safety_unsafe: Gauge,
+    /// Requests refused 401 or 403, by status.
+    pub auth_failures: Family<AuthStatusLabel, Counter>,
+    /// Connections open now (TCP and Unix socket).
+    pub connections_open: Gauge,
+    /// Connections the daemon closed itself, by reason.
+    pub connections_closed: Family<CloseReasonLabel, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -124,8 +145,40 @@ impl Default for Metrics {
             "1 while latched unsafe: a make-safe could not confirm the laser disarmed (cleared by POST /v1/safety/acknowledge)",
             safety_unsafe.clone(),
         );
+        let auth_failures = Family::<AuthStatusLabel, Counter>::default();
+        registry.register(
+            "auth_failures",
+            "Requests refused for a missing or invalid token (401) or forbidden (403), by status",
+            auth_failures.clone(),
+        );
+        let connections_open = Gauge::default();
+        registry.register(
+            "connections_open",
+            "Client connections open now (TCP and Unix socket)",
+            connections_open.clone(),
+        );
+        let connections_closed = Family::<CloseReasonLabel, Counter>::default();
+        registry.register(
+            "connections_closed",
+            "Connections the daemon closed itself: evicted at the cap, idle timeout, over capacity",
+            connections_closed.clone(),
+        );
+        // Every series exists from the start at 0, so an alert on its rate sees the first event.
+        for status in ["401", "403"] {
+            let _ = auth_failures.get_or_create(&AuthStatusLabel {
+                status: status.to_owned(),
+            });
+        }
+        for reason in ["evicted", "idle-timeout", "over-capacity"] {
+            let _ = connections_closed.get_or_create(&CloseReasonLabel {
+                reason: reason.to_owned(),
+            });
+        }
         Self {
             registry,
+            auth_failures,
+            connections_open,
+            connections_closed,
             runs,
             runs_finished,
             patterns_acquired,
@@ -153,6 +206,24 @@ impl Metrics {
     pub fn run_deleted(&self, reason: &str) {
         self.runs_deleted
             .get_or_create(&ReasonLabel {
+                reason: reason.to_owned(),
+            })
+            .inc();
+    }
+
+    /// Counts one request refused with `status` (401 or 403).
+    pub fn auth_failure(&self, status: u16) {
+        self.auth_failures
+            .get_or_create(&AuthStatusLabel {
+                status: status.to_string(),
+            })
+            .inc();
+    }
+
+    /// Counts one connection the daemon closed for `reason`.
+    pub fn connection_closed(&self, reason: &str) {
+        self.connections_closed
+            .get_or_create(&CloseReasonLabel {
                 reason: reason.to_owned(),
             })
             .inc();
