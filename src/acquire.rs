@@ -156,6 +156,10 @@ pub enum StorageFailure {
     Corrupt,
     /// A value storage refused (`storage-invalid`).
     Invalid,
+    /// The file system is full (`storage-no-space`).
+    NoSpace,
+    /// Free space fell below the configured reserve (`storage-reserve`).
+    Reserve,
 }
 
 /// The class of a run's failure: a device's own [`ErrorKind`], carried unchanged from the
@@ -181,11 +185,13 @@ pub enum RunErrorKind {
     RunFolder,
     /// The results could not be computed from the run's input (`invalid-input`).
     InvalidInput,
+    /// The daemon ended (a shutdown, a restart) while the run was under way (`interrupted`).
+    Interrupted,
 }
 
 impl RunErrorKind {
     /// Every kind that is not a device's, with [`ErrorKind::ALL`] making up the rest.
-    const ENGINE: [RunErrorKind; 11] = [
+    const ENGINE: [RunErrorKind; 14] = [
         RunErrorKind::SafetyStop,
         RunErrorKind::Interlock,
         RunErrorKind::Unavailable,
@@ -194,9 +200,12 @@ impl RunErrorKind {
         RunErrorKind::Storage(StorageFailure::Io),
         RunErrorKind::Storage(StorageFailure::Corrupt),
         RunErrorKind::Storage(StorageFailure::Invalid),
+        RunErrorKind::Storage(StorageFailure::NoSpace),
+        RunErrorKind::Storage(StorageFailure::Reserve),
         RunErrorKind::Io,
         RunErrorKind::RunFolder,
         RunErrorKind::InvalidInput,
+        RunErrorKind::Interrupted,
     ];
 
     /// The name in run folders, the API and metrics labels.
@@ -211,9 +220,12 @@ impl RunErrorKind {
             RunErrorKind::Storage(StorageFailure::Io) => "storage-io",
             RunErrorKind::Storage(StorageFailure::Corrupt) => "storage-corrupt",
             RunErrorKind::Storage(StorageFailure::Invalid) => "storage-invalid",
+            RunErrorKind::Storage(StorageFailure::NoSpace) => "storage-no-space",
+            RunErrorKind::Storage(StorageFailure::Reserve) => "storage-reserve",
             RunErrorKind::Io => "io",
             RunErrorKind::RunFolder => "run-folder",
             RunErrorKind::InvalidInput => "invalid-input",
+            RunErrorKind::Interrupted => "interrupted",
         }
     }
 
@@ -243,6 +255,8 @@ impl From<&crate::storage::StorageError> for RunErrorKind {
             S::Sqlite { .. } => StorageFailure::Sqlite,
             S::Io { .. } => StorageFailure::Io,
             S::Corrupt { .. } => StorageFailure::Corrupt,
+            S::NoSpace { .. } => StorageFailure::NoSpace,
+            S::Reserve { .. } => StorageFailure::Reserve,
             // A run's chunks are not where keys and ids are looked up; should they ever fail
             // that way, the request the storage refused is the closest class.
             S::Invalid { .. } | S::DuplicateIdempotencyKey { .. } | S::NotFound { .. } => {
@@ -259,6 +273,7 @@ impl From<&crate::error::Error> for RunErrorKind {
             E::Io { .. } => RunErrorKind::Io,
             E::RunFolder { .. } => RunErrorKind::RunFolder,
             E::Rig { .. } => RunErrorKind::Unavailable,
+            E::Storage(e) => RunErrorKind::from(e),
             E::Layout(_)
             | E::Scene(_)
             | E::Physics(_)

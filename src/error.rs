@@ -47,6 +47,9 @@ pub enum Error {
         /// Which device, and why.
         message: String,
     },
+    /// Storing a file failed (a full disk among others), as the storage layer reported it.
+    #[error(transparent)]
+    Storage(#[from] crate::storage::StorageError),
     /// A run folder's content is inconsistent or unreadable.
     #[error("run folder {path}: {message}")]
     RunFolder {
@@ -70,6 +73,7 @@ impl Error {
             Error::Calibration(e) => e.kind(),
             Error::Rig { .. } => "rig-unavailable",
             Error::RunFolder { .. } => "run-folder",
+            Error::Storage(e) => e.kind(),
         }
     }
 

@@ -479,6 +479,7 @@ pub async fn post_calibration(
                 message: e.to_string(),
             },
             StartError::Folder(message) => ApiError::Storage { message },
+            StartError::InsufficientStorage(message) => ApiError::InsufficientStorage { message },
         })?;
     let control = reservation.control().clone();
     let task_state = state.clone();

@@ -143,6 +143,56 @@ impl Default for LayoutLimits {
     }
 }
 
+/// How the daemon guards its data directory against a full disk (`[storage]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StorageConfig {
+    /// Free space, bytes, kept for the catalogue and for the results a run writes when it
+    /// ends: a run is refused when its estimated size does not fit in the free space minus
+    /// this reserve, and a running run stops (failed, data kept) once free space falls below
+    /// it. 0 turns both checks into "does it fit at all".
+    pub reserve_bytes: u64,
+    /// Seconds between attempts to recover a run folder, or to write a final state, that failed
+    /// (a full disk); attempts go on until they succeed.
+    pub recovery_retry_s: f64,
+}
+
+/// Default [`StorageConfig::reserve_bytes`]: 256 MiB, several times what the largest run's
+/// results and the catalogue need at the end of a run.
+pub const DEFAULT_RESERVE_BYTES: u64 = 256 * 1024 * 1024;
+/// Default [`StorageConfig::recovery_retry_s`].
+pub const DEFAULT_RECOVERY_RETRY_S: f64 = 30.0;
+/// Longest accepted [`StorageConfig::recovery_retry_s`]: one day.
+pub const MAX_RECOVERY_RETRY_S: f64 = 86_400.0;
+
+impl Default for StorageConfig {
+    fn default() -> Self {
+        Self {
+            reserve_bytes: DEFAULT_RESERVE_BYTES,
+            recovery_retry_s: DEFAULT_RECOVERY_RETRY_S,
+        }
+    }
+}
+
+impl StorageConfig {
+    /// Checks the section; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = self.recovery_retry_s;
+        if !(r.is_finite() && (0.01..=MAX_RECOVERY_RETRY_S).contains(&r)) {
+            return Err(ConfigError::invalid(
+                "storage.recovery_retry_s",
+                format!("must be 0.01 ..= {MAX_RECOVERY_RETRY_S} seconds, not {r}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// [`StorageConfig::recovery_retry_s`] as a duration.
+    pub fn recovery_retry(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.recovery_retry_s.clamp(0.01, MAX_RECOVERY_RETRY_S))
+    }
+}
+
 /// Access control.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -403,6 +453,8 @@ pub struct Config {
     pub sim_timing: SimTiming,
     /// Which calibration runs use by default, and how old one may be.
     pub calibration: crate::calibration::store::CalibrationConfig,
+    /// Free-space reserve and recovery retries (`[storage]`).
+    pub storage: StorageConfig,
     /// The rig's nominal instrument (`[instrument]`): what every daemon run's reconstruction
     /// assumes without a calibration, and what the laser limits are checked on. On the `sim`
     /// backend it is also the simulated rig's true instrument unless a run asks for another.
@@ -423,6 +475,7 @@ impl Default for Config {
             devices: DevicesConfig::default(),
             sim_timing: SimTiming::Fast,
             calibration: Default::default(),
+            storage: StorageConfig::default(),
             instrument: Instrument::default(),
         }
     }
@@ -531,6 +584,7 @@ impl Config {
         self.calibration
             .validate()
             .map_err(|(field, message)| ConfigError::invalid(field, message))?;
+        self.storage.validate()?;
         self.instrument.validate().map_err(|e| {
             let field = e
                 .field()
@@ -727,6 +781,28 @@ saturation_counts_per_bin = 65535
             matches!(&e, ConfigError::Invalid { field, .. } if field == "instrument.laser.pulse_energy_j"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_storage_section_has_defaults_and_checked_units() {
+        let c = Config::default();
+        assert_eq!(c.storage.reserve_bytes, DEFAULT_RESERVE_BYTES);
+        let c = Config::from_toml_str(
+            "[storage]\nreserve_bytes = 0\nrecovery_retry_s = 0.5\n",
+            "t.toml",
+        )
+        .expect("parses");
+        c.validate().expect("valid");
+        assert_eq!(c.storage.reserve_bytes, 0);
+        assert_eq!(c.storage.recovery_retry(), std::time::Duration::from_millis(500));
+        for bad in ["0", "-1", "1e9", "nan"] {
+            let c = Config::from_toml_str(&format!("[storage]\nrecovery_retry_s = {bad}\n"), "t")
+                .expect("parses");
+            let e = c.validate().expect_err("out of range");
+            assert!(e.to_string().contains("storage.recovery_retry_s"), "{e}");
+        }
+        let e = Config::from_toml_str("[storage]\nreserve = 1\n", "t").expect_err("unknown");
+        assert!(e.to_string().contains("reserve"), "{e}");
     }
 
     #[test]

@@ -28,6 +28,14 @@ pub struct DeviceErrorLabel {
     pub kind: String,
 }
 
+/// Label of a storage failure: the file's name (its last path component, never the run's
+/// folder, so the number of series stays bounded).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct FileLabel {
+    /// `histograms.chunks`, `catalogue.sqlite`, `histograms.npy`, ...
+    pub file: String,
+}
+
 /// Labels of a request latency sample.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RequestLabel {
@@ -56,6 +64,8 @@ pub struct Metrics {
     pub request_seconds: Family<RequestLabel, Histogram>,
     /// Safety stops and make-safes performed.
     pub make_safe_total: Counter,
+    /// Writes that failed (full disk, I/O error), by file name.
+    pub storage_failures: Family<FileLabel, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -74,6 +84,7 @@ impl Default for Metrics {
             latency_histogram as fn() -> Histogram,
         );
         let make_safe_total = Counter::default();
+        let storage_failures = Family::<FileLabel, Counter>::default();
         registry.register("runs", "Runs in the catalogue by state", runs.clone());
         registry.register(
             "runs_finished",
@@ -100,6 +111,11 @@ impl Default for Metrics {
             "Make-safe operations performed (end of run, stops, shutdown)",
             make_safe_total.clone(),
         );
+        registry.register(
+            "storage_failures",
+            "Writes to the data directory that failed (full disk, I/O error), by file name",
+            storage_failures.clone(),
+        );
         Self {
             registry,
             runs,
@@ -108,6 +124,7 @@ impl Default for Metrics {
             device_errors,
             request_seconds,
             make_safe_total,
+            storage_failures,
         }
     }
 }
@@ -121,6 +138,17 @@ impl Metrics {
                 kind: kind.to_owned(),
             })
             .inc();
+    }
+
+    /// Counts one failed write to the file at `path` (labelled by its name only).
+    pub fn storage_failure(&self, path: &str) {
+        let file = std::path::Path::new(path)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("data-dir")
+            .trim_end_matches(".tmp")
+            .to_owned();
+        self.storage_failures.get_or_create(&FileLabel { file }).inc();
     }
 
     /// Sets the per-state gauge from catalogue counts.

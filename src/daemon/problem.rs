@@ -211,6 +211,12 @@ pub enum ApiError {
         /// The backend.
         backend: String,
     },
+    /// The run would not fit in the data directory's free space minus the reserve.
+    #[error("insufficient storage: {message}")]
+    InsufficientStorage {
+        /// What the run needs and what is free.
+        message: String,
+    },
     /// Storage failed.
     #[error("storage failed: {message}")]
     Storage {
@@ -253,6 +259,7 @@ impl ApiError {
             ApiError::IdempotencyKeyReused { .. } => "idempotency-key-reused",
             ApiError::NotSimulated { .. } => "not-simulated",
             ApiError::Storage { .. } => "storage",
+            ApiError::InsufficientStorage { .. } => "insufficient-storage",
             ApiError::Internal { .. } => "internal",
         }
     }
@@ -291,6 +298,7 @@ impl ApiError {
             ApiError::Storage { .. } | ApiError::Internal { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
+            ApiError::InsufficientStorage { .. } => StatusCode::INSUFFICIENT_STORAGE,
         }
     }
 
@@ -321,6 +329,7 @@ impl ApiError {
             ApiError::IdempotencyKeyReused { .. } => "Idempotency key reused",
             ApiError::NotSimulated { .. } => "Not simulated",
             ApiError::Storage { .. } => "Storage failure",
+            ApiError::InsufficientStorage { .. } => "Insufficient storage",
             ApiError::Internal { .. } => "Internal error",
         }
     }

@@ -8,6 +8,10 @@
 //! still make the rig safe. Histograms go to storage as they arrive; a run counts a pattern done
 //! only once its chunk is on disk.
 
+mod durability;
+
+pub use durability::Ending;
+
 use super::config::Config;
 use super::events::RunEvents;
 use super::hardware::HardwareDevices;
@@ -69,6 +73,9 @@ pub enum StartError {
     /// Writing the run folder failed.
     #[error("{0}")]
     Folder(String),
+    /// The run's estimated size does not fit in the free space minus the reserve.
+    #[error("{0}")]
+    InsufficientStorage(String),
 }
 
 /// A validated run, ready to start.
@@ -247,6 +254,8 @@ struct Inner {
     scene: RwLock<Arc<Scene>>,
     shutting_down: watch::Sender<bool>,
     create_lock: tokio::sync::Mutex<()>,
+    /// Runs left unfinished by a previous process whose recovery failed on a write; retried.
+    recovering: Mutex<Vec<String>>,
 }
 
 /// The run manager; cheap to clone.
@@ -288,26 +297,6 @@ impl RunManager {
             message: e.to_string(),
         })?;
         let catalogue = Catalogue::open(&config.data_dir.join("catalogue.sqlite"))?;
-        let recovered = catalogue.mark_unfinished_interrupted(storage::now_unix_s())?;
-        for id in &recovered {
-            let dir = runs_dir.join(id);
-            match recover_folder(&dir) {
-                Ok(summary) => {
-                    let summary = serde_json::to_value(&summary).ok();
-                    let _ = catalogue.finish(
-                        id,
-                        RunState::Interrupted,
-                        None,
-                        summary.as_ref(),
-                        storage::now_unix_s(),
-                    );
-                    tracing::warn!(run = %id, "run was left unfinished by the previous process: marked interrupted, its stored histograms kept");
-                }
-                Err(e) => {
-                    tracing::warn!(run = %id, "run was left unfinished; its data could not be recovered: {e}");
-                }
-            }
-        }
         let scene = load_scene_file(&config.data_dir).unwrap_or_else(|| {
             Scene::builtin("paper").unwrap_or_else(|_| Scene {
                 name: "empty".into(),
@@ -318,7 +307,7 @@ impl RunManager {
         let hardware = (config.backend == Backend::Hardware)
             .then(|| devices.unwrap_or_else(|| HardwareDevices::start(&config.devices)));
         let (shutting_down, _) = watch::channel(false);
-        Ok(Self {
+        let manager = Self {
             inner: Arc::new(Inner {
                 config: config.clone(),
                 runs_dir,
@@ -332,8 +321,12 @@ impl RunManager {
                 scene: RwLock::new(Arc::new(scene)),
                 shutting_down,
                 create_lock: tokio::sync::Mutex::new(()),
+                recovering: Mutex::new(Vec::new()),
             }),
-        })
+        };
+        manager.recover_unfinished();
+        manager.spawn_storage_retries();
+        Ok(manager)
     }
 
     /// The catalogue.
@@ -439,6 +432,7 @@ impl RunManager {
             return Err(StartError::ShuttingDown);
         }
         self.check_rig_free()?;
+        self.check_free_space(&plan.prepared)?;
         let id = storage::new_run_id();
         let dir = self.run_dir(&id);
         let mut prepared = plan.prepared;
@@ -495,10 +489,18 @@ impl RunManager {
         self.events(&id)
             .publish("state", state_payload(&view), false);
         let manager = self.clone();
-        tokio::spawn(async move {
+        let task_id = id.clone();
+        let task = tokio::spawn(async move {
             manager
-                .run_task(id, prepared, control, live, writer, (safe_tx, done_tx))
+                .run_task(task_id, prepared, control, live, writer, (safe_tx, done_tx))
                 .await;
+        });
+        // Whatever ends the run's task, a panic included, the run must not stay active.
+        let watcher = self.clone();
+        tokio::spawn(async move {
+            if task.await.is_err() {
+                watcher.run_task_died(&id).await;
+            }
         });
         Ok(view)
     }
@@ -608,7 +610,21 @@ impl RunManager {
         let events = self.events(&id);
         let now = storage::now_unix_s();
         if let Err(e) = self.inner.catalogue.set_state(&id, RunState::Running, now) {
-            tracing::error!(run = %id, "catalogue: {e}");
+            // Nothing has moved yet: the run ends here rather than measure what it could not
+            // record.
+            self.storage_failed(&id, &e);
+            let error = durability::storage_run_error("set_state", &e, None);
+            self.finish_run(&id, &events, Ending::Failed(error), None);
+            let safety = SafetyReport {
+                laser_disarmed: true,
+                dmd_parked: true,
+                at_unix_s: storage::now_unix_s(),
+                errors: vec!["no rig was opened".into()],
+            };
+            let _ = safe.send(Some(safety.clone()));
+            let _ = done.send(Some(safety));
+            self.set_active(None);
+            return;
         }
         self.publish_state(&id, &events, false);
         tracing::info!(run = %id, patterns = prepared.plan.patterns, "run started");
@@ -645,7 +661,7 @@ impl RunManager {
                     at_unix_s: storage::now_unix_s(),
                     errors: vec!["no rig was opened".into()],
                 };
-                self.finish_run(&id, &events, RunState::Failed, Some(&error), None);
+                self.finish_run(&id, &events, Ending::Failed(error), None);
                 let _ = safe.send(Some(safety.clone()));
                 let _ = done.send(Some(safety));
                 self.set_active(None);
@@ -729,6 +745,13 @@ impl RunManager {
                 outcome.error = Some(e);
             }
         }
+        // The summary carries the same reason as the catalogue.
+        let ending = Ending::of_outcome(
+            outcome.status,
+            outcome.error.clone(),
+            outcome.histograms.len() as u64,
+        );
+        outcome.error = ending.error().cloned();
         if let Some(e) = &outcome.error {
             self.inner.metrics.device_error(&e.device, e.kind.as_str());
         }
@@ -748,26 +771,21 @@ impl RunManager {
             (outcome, summary)
         })
         .await;
-        let (state, error, summary) = match written {
-            Ok((outcome, Ok(summary))) => (
-                state_of(outcome.status),
-                outcome.error.clone(),
-                serde_json::to_value(&summary).ok(),
-            ),
-            Ok((outcome, Err(e))) => (
-                RunState::Failed,
-                Some(outcome.error.clone().unwrap_or(RunError {
+        let (ending, summary) = match written {
+            Ok((_, Ok(summary))) => (ending, serde_json::to_value(&summary).ok()),
+            Ok((outcome, Err(e))) => {
+                self.results_failed(&id, &e);
+                let reason = outcome.error.clone().unwrap_or(RunError {
                     device: "storage".into(),
                     operation: "write_results".into(),
                     kind: RunErrorKind::from(&e),
                     message: e.to_string(),
                     pattern: None,
-                })),
-                None,
-            ),
+                });
+                (Ending::Failed(reason), None)
+            }
             Err(_) => (
-                RunState::Failed,
-                Some(RunError {
+                Ending::Failed(RunError {
                     device: "engine".into(),
                     operation: "write_results".into(),
                     kind: RunErrorKind::Panic,
@@ -779,7 +797,8 @@ impl RunManager {
             ),
         };
         drop(live);
-        self.finish_run(&id, &events, state, error.as_ref(), summary.as_ref());
+        let state = ending.state();
+        self.finish_run(&id, &events, ending, summary.as_ref());
         tracing::info!(run = %id, state = state.as_str(), "run ended");
         let _ = done.send(Some(safety));
         self.set_active(None);
@@ -858,22 +877,28 @@ impl RunManager {
         }
     }
 
+    /// The one place a run ends: its final state (with the reason, for a failure or an
+    /// interruption) goes to the catalogue, or is held in memory when the catalogue cannot be
+    /// written, and the final `state` event ends its followers' streams either way.
     fn finish_run(
         &self,
         id: &str,
         events: &RunEvents,
-        state: RunState,
-        error: Option<&RunError>,
+        ending: Ending,
         summary: Option<&serde_json::Value>,
     ) {
-        let error = error.and_then(|e| serde_json::to_value(e).ok());
-        if let Err(e) =
-            self.inner
-                .catalogue
-                .finish(id, state, error.as_ref(), summary, storage::now_unix_s())
-        {
-            tracing::error!(run = %id, "catalogue: {e}");
-        }
+        let state = ending.state();
+        let error = ending.error().and_then(|e| serde_json::to_value(e).ok());
+        self.record_final(
+            id,
+            &storage::FinalState {
+                state,
+                error: error.clone(),
+                summary: summary.cloned(),
+                finished_unix_s: storage::now_unix_s(),
+                patterns_done: None,
+            },
+        );
         self.inner
             .metrics
             .runs_finished
@@ -881,7 +906,38 @@ impl RunManager {
                 state: state.as_str().to_owned(),
             })
             .inc();
-        self.publish_state(id, events, true);
+        match self.view(id) {
+            Ok(Some(view)) => events.publish("state", state_payload(&view), true),
+            // The catalogue cannot even be read: the followers still learn how the run ended.
+            _ => events.publish(
+                "state",
+                serde_json::json!({"id": id, "state": state, "progress": null, "error": error}),
+                true,
+            ),
+        }
+    }
+
+    /// The run's task ended without finishing the run (a panic outside the engine): the rig is
+    /// made safe and the run failed, so it does not stay active.
+    async fn run_task_died(&self, id: &str) {
+        tracing::error!(run = %id, "the run's task ended unexpectedly (a bug): making the rig safe");
+        let _ = self.make_safe_slot().await;
+        let events = self.events(id);
+        let error = RunError {
+            device: "engine".into(),
+            operation: "run".into(),
+            kind: RunErrorKind::Panic,
+            message: "the run's task ended unexpectedly (a bug); the rig was made safe and the \
+                      stored histograms kept"
+                .into(),
+            pattern: None,
+        };
+        if self.view(id).ok().flatten().is_none_or(|v| !v.state.is_terminal()) {
+            self.finish_run(id, &events, Ending::Failed(error), None);
+        }
+        if self.active_id().as_deref() == Some(id) {
+            self.set_active(None);
+        }
     }
 
     fn publish_state(&self, id: &str, events: &RunEvents, terminal: bool) {
@@ -1059,12 +1115,9 @@ impl DaemonSink {
             return Ok(());
         }
         let before = self.writer.durable();
-        let durable = self.writer.flush().map_err(|e| RunError {
-            device: "storage".into(),
-            operation: "write_chunk".into(),
-            kind: RunErrorKind::from(&e),
-            message: e.to_string(),
-            pattern: Some(before),
+        let durable = self.writer.flush().map_err(|e| {
+            self.manager.storage_failed(&self.id, &e);
+            durability::storage_run_error("write_chunk", &e, Some(before))
         })?;
         self.last_flush = Instant::now();
         self.manager
@@ -1072,12 +1125,21 @@ impl DaemonSink {
             .metrics
             .patterns_acquired
             .inc_by(durable.saturating_sub(before));
-        let _ = self.manager.inner.catalogue.set_progress(
-            &self.id,
-            durable,
-            self.total,
-            storage::now_unix_s(),
-        );
+        // Progress that cannot be recorded fails the run like a chunk that cannot be written:
+        // otherwise the catalogue would keep showing a stale figure for a run still going.
+        self.manager
+            .inner
+            .catalogue
+            .set_progress(&self.id, durable, self.total, storage::now_unix_s())
+            .map_err(|e| {
+                self.manager.storage_failed(&self.id, &e);
+                durability::storage_run_error("update_catalogue", &e, Some(durable))
+            })?;
+        // Checked at every chunk: the run stops while the reserve still holds the catalogue's
+        // and the results' last writes.
+        self.manager
+            .check_reserve()
+            .map_err(|e| durability::storage_run_error("check_free_space", &e, Some(durable)))?;
         if let Ok(Some(view)) = self.manager.view(&self.id) {
             self.events.publish(
                 "progress",
@@ -1128,15 +1190,6 @@ impl PatternSink for DaemonSink {
             self.flush()?;
         }
         Ok(())
-    }
-}
-
-fn state_of(status: RunStatus) -> RunState {
-    match status {
-        RunStatus::Succeeded => RunState::Succeeded,
-        RunStatus::Failed => RunState::Failed,
-        RunStatus::Interrupted => RunState::Interrupted,
-        RunStatus::Cancelled => RunState::Cancelled,
     }
 }
 
@@ -1233,7 +1286,8 @@ fn load_scene_file(data_dir: &Path) -> Option<Scene> {
 
 /// Turns a folder a crashed process left behind into a readable run folder: the histograms of
 /// every complete chunk become `patterns.npy`/`histograms.npy`, then the results are computed.
-pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
-    run::materialize_chunks(dir).map_err(|e| e.to_string())?;
-    run::reconstruct_folder(dir, None, None).map_err(|e| e.to_string())
+/// Only complete chunks become rows, and every array is written whole or not at all.
+pub fn recover_folder(dir: &Path) -> Result<run::Summary, crate::Error> {
+    run::materialize_chunks(dir)?;
+    run::reconstruct_folder(dir, None, None)
 }

@@ -260,7 +260,8 @@ fn created(view_id: &str, state: &str) -> Response {
         (status = 409, description = "`instrument-busy` (names the active run) or `interlock`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid fields, one entry each in `errors`; or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
-        (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json")
+        (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "`insufficient-storage`: the run's estimated size does not fit in the free space minus `storage.reserve_bytes`", body = Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn post_run(
@@ -320,6 +321,9 @@ pub async fn post_run(
         }),
         Err(StartError::Storage(e)) => Err(storage_error(e)),
         Err(StartError::Folder(message)) => Err(ApiError::Storage { message }),
+        Err(StartError::InsufficientStorage(message)) => {
+            Err(ApiError::InsufficientStorage { message })
+        }
     }
 }
 
@@ -581,6 +585,23 @@ async fn serve_file(
         });
     }
     let path = state.runs().run_dir(id).join(file);
+    if file.ends_with(".npy") {
+        // A short array (written by an older version, or damaged since) is not served: every
+        // reader would trust a header that promises rows the file does not hold.
+        let check = path.clone();
+        let checked = tokio::task::spawn_blocking(move || storage::npy::check_npy_file(&check))
+            .await
+            .unwrap_or_else(|_| Ok(()));
+        if let Err(e) = checked {
+            if path.exists() {
+                tracing::warn!(run = %id, "not serving {}: {e}", path.display());
+            }
+            return Err(ApiError::ResultNotFound {
+                id: id.to_owned(),
+                name: asked.to_owned(),
+            });
+        }
+    }
     let f = match tokio::fs::File::open(&path).await {
         Ok(f) => f,
         Err(_) => {

@@ -10,7 +10,9 @@ use crate::imaging::patterns::PatternSet;
 use crate::imaging::recon::{reconstruct, HistogramSet};
 use crate::imaging::response::{InstrumentResponse, NominalResponse};
 use crate::render;
+use crate::storage::{AtomicFile, StorageError};
 use ndarray::Array2;
+use ndarray_npy::WriteNpyExt;
 use r3dcgi_instrument::Instrument;
 use r3dcgi_sim::scene::SceneError;
 use r3dcgi_sim::Scene;
@@ -59,7 +61,31 @@ pub fn write_point_cloud(
     for (x, y, z) in points {
         let _ = writeln!(text, "{x:.6} {y:.6} {z:.6}");
     }
-    std::fs::write(path, text).map_err(|e| Error::io(path, e))
+    crate::storage::write_atomic(path, text.as_bytes())?;
+    Ok(())
+}
+
+/// Writes an `.npy` array to `path` whole or not at all (a temporary file renamed into place),
+/// so a reader never finds a header that promises rows the file does not hold.
+pub fn write_npy_atomic(path: &Path, array: &impl WriteNpyExt) -> Result<()> {
+    let mut f = AtomicFile::create(path)?;
+    array.write_npy(&mut f).map_err(|e| match e {
+        ndarray_npy::WriteNpyError::Io(io) => Error::from(StorageError::from_io(path, io)),
+        other => Error::io(path, other),
+    })?;
+    f.commit()?;
+    Ok(())
+}
+
+/// Writes a PNG with `render` to a temporary file, then puts it in place atomically.
+pub fn write_png_atomic(path: &Path, render: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = crate::storage::files::temp_path(path);
+    if let Err(e) = render(&tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    crate::storage::files::commit_written(&tmp, path)?;
+    Ok(())
 }
 
 /// Writes a preview of a run in progress to `path` (atomically): the depth map of what has been
@@ -86,9 +112,7 @@ pub fn write_preview(
         })
         .collect();
     let depth = depth_map(&images, n);
-    let tmp = path.with_extension("png.tmp");
-    render::write_depth(&tmp, &depth, n)?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    write_png_atomic(path, |tmp| render::write_depth(tmp, &depth, n))
 }
 
 /// Writes `patterns.npy`, `histograms.npy` and `saturated.npy` from the run's chunk file (what a
@@ -100,6 +124,16 @@ pub fn materialize_chunks(dir: &Path) -> Result<usize> {
     let (patterns, histograms) = read_chunk_file(dir)?;
     write_raw(dir, &patterns, &histograms)?;
     Ok(patterns.len())
+}
+
+/// The rows of the run folder's chunk file that are fully stored (complete, checksum-valid
+/// chunks), without writing anything; `None` without a chunk file.
+pub fn stored_rows(dir: &Path) -> Result<Option<usize>> {
+    if !dir.join(crate::storage::CHUNK_FILE).is_file() {
+        return Ok(None);
+    }
+    let (patterns, _) = read_chunk_file(dir)?;
+    Ok(Some(patterns.len()))
 }
 
 fn read_chunk_file(dir: &Path) -> Result<(PatternSet, HistogramSet)> {
@@ -163,39 +197,45 @@ pub fn depth_map(images: &[(bool, f64, Vec<f64>)], n: usize) -> Vec<Option<f64>>
 pub(super) fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::io(path, e))?;
     // Write then rename, so a crash never leaves half a JSON file behind.
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text + "\n").map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    crate::storage::write_atomic(path, (text + "\n").as_bytes())?;
+    Ok(())
 }
 
 pub(super) fn write_f32(path: &Path, values: &[f64], rows: usize, cols: usize) -> Result<()> {
     let data: Vec<f32> = values.iter().map(|&v| v as f32).collect();
     let arr = Array2::from_shape_vec((rows, cols), data).map_err(|e| Error::io(path, e))?;
-    ndarray_npy::write_npy(path, &arr).map_err(|e| Error::io(path, e))
+    write_npy_atomic(path, &arr)
 }
 
 pub(super) fn write_f64(path: &Path, values: &[f64]) -> Result<()> {
     let arr = ndarray::Array1::from_vec(values.to_vec());
-    ndarray_npy::write_npy(path, &arr).map_err(|e| Error::io(path, e))
+    write_npy_atomic(path, &arr)
 }
 
-/// Writes `patterns.npy` (M x cells, u8) and `histograms.npy` (M x bins, u32).
+/// Writes `patterns.npy` (M x cells, u8), `histograms.npy` (M x bins, u32) and
+/// `saturated.npy` (M, u8), each whole or not at all, with the same M rows in all three: a
+/// histogram without all of its bins is not written, and neither is its pattern.
 pub fn write_raw(dir: &Path, patterns: &PatternSet, histograms: &HistogramSet) -> Result<()> {
+    let rows = patterns
+        .len()
+        .min(histograms.counts.len() / histograms.bins.max(1));
     let p = dir.join("patterns.npy");
-    let arr = Array2::from_shape_vec((patterns.len(), patterns.cells()), patterns.to_bytes())
-        .map_err(|e| Error::io(&p, e))?;
-    ndarray_npy::write_npy(&p, &arr).map_err(|e| Error::io(&p, e))?;
+    let mut bytes = patterns.to_bytes();
+    bytes.truncate(rows * patterns.cells());
+    let arr =
+        Array2::from_shape_vec((rows, patterns.cells()), bytes).map_err(|e| Error::io(&p, e))?;
+    write_npy_atomic(&p, &arr)?;
     let h = dir.join("histograms.npy");
     let arr = Array2::from_shape_vec(
-        (histograms.len(), histograms.bins),
-        histograms.counts.clone(),
+        (rows, histograms.bins),
+        histograms.counts[..rows * histograms.bins].to_vec(),
     )
     .map_err(|e| Error::io(&h, e))?;
-    ndarray_npy::write_npy(&h, &arr).map_err(|e| Error::io(&h, e))?;
+    write_npy_atomic(&h, &arr)?;
     let s = dir.join("saturated.npy");
     let mut flags: Vec<u8> = histograms.saturated.iter().map(|&f| u8::from(f)).collect();
-    flags.resize(histograms.len(), 0);
-    ndarray_npy::write_npy(&s, &ndarray::Array1::from_vec(flags)).map_err(|e| Error::io(&s, e))
+    flags.resize(rows, 0);
+    write_npy_atomic(&s, &ndarray::Array1::from_vec(flags))
 }
 
 /// Reads and checks `patterns.npy` and `histograms.npy` of a run folder.

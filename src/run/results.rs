@@ -2,8 +2,8 @@
 //! the depth map and `summary.json`, after an acquisition or again from a folder.
 
 use super::folder::{
-    depth_map, histogram_set, read_folder, write_f32, write_f64, write_json, write_point_cloud,
-    write_raw, RunFolder,
+    depth_map, histogram_set, read_folder, write_f32, write_f64, write_json, write_png_atomic,
+    write_point_cloud, write_raw, RunFolder,
 };
 use super::request::PreparedRun;
 use super::spec::{RunSpec, SliceSummary, Summary, Timings};
@@ -422,7 +422,9 @@ fn reconstruct_and_write(
                 q as usize,
             )?;
         }
-        render::write_grey(&out.join(format!("slice_{k}.png")), &image, n)?;
+        write_png_atomic(&out.join(format!("slice_{k}.png")), |tmp| {
+            render::write_grey(tmp, &image, n)
+        })?;
         if has_truth {
             let truth_img = truth_image(scene, layout.field_radius_mm(), n, distance);
             write_f32(&out.join(format!("truth_{k}.npy")), &truth_img, n, n)?;
@@ -437,7 +439,9 @@ fn reconstruct_and_write(
     let depth = depth_map(&images, n);
     let depth_f32: Vec<f64> = depth.iter().map(|d| d.unwrap_or(0.0)).collect();
     write_f32(&out.join("depth.npy"), &depth_f32, n, n)?;
-    render::write_depth(&out.join("depth.png"), &depth, n)?;
+    write_png_atomic(&out.join("depth.png"), |tmp| {
+        render::write_depth(tmp, &depth, n)
+    })?;
     write_point_cloud(
         &out.join("pointcloud.ply"),
         &depth,

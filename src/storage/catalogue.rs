@@ -10,6 +10,7 @@
 use super::{Result, StorageError};
 use rusqlite::{params, Connection, OptionalExtension};
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -142,14 +143,47 @@ pub struct RunRecord {
     pub first_pattern_unix_s: Option<f64>,
 }
 
+/// How a run ended, as [`Catalogue::finish_with`] records it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FinalState {
+    /// The terminal state.
+    pub state: RunState,
+    /// Why it failed or was interrupted (JSON of the run error).
+    pub error: Option<serde_json::Value>,
+    /// The run's summary, if results were written.
+    pub summary: Option<serde_json::Value>,
+    /// When it ended, Unix seconds.
+    pub finished_unix_s: f64,
+    /// Patterns stored, when the end changes the figure (after a recovery: the rows
+    /// recovered); `None` keeps the recorded progress.
+    pub patterns_done: Option<u64>,
+}
+
+impl FinalState {
+    fn apply(&self, rec: &mut RunRecord) {
+        rec.state = self.state;
+        rec.error = self.error.clone();
+        rec.summary = self.summary.clone();
+        rec.finished_unix_s = Some(self.finished_unix_s);
+        if let Some(done) = self.patterns_done {
+            rec.patterns_done = done;
+        }
+    }
+}
+
 /// The run catalogue; one per data directory, shared between the HTTP handlers and the workers.
 ///
 /// A single connection behind a mutex is enough: every operation is a short statement, and
 /// serialising them keeps SQLite's locking out of the picture within the process.
+///
+/// A final state that could not be written (a full disk) is kept in memory and served by
+/// every read as if it were stored, until [`Catalogue::retry_unpersisted`] writes it: a run
+/// whose worker has ended must never read as running.
 #[derive(Debug)]
 pub struct Catalogue {
     conn: Mutex<Connection>,
     path: PathBuf,
+    unpersisted: Mutex<HashMap<String, FinalState>>,
 }
 
 /// The row as SQLite hands it over, before it is checked and decoded.
@@ -237,6 +271,12 @@ fn sql_error(path: &Path, e: rusqlite::Error) -> StorageError {
         if code.code == rusqlite::ErrorCode::NotADatabase {
             return StorageError::corrupt(path, e.to_string());
         }
+        if code.code == rusqlite::ErrorCode::DiskFull {
+            return StorageError::NoSpace {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            };
+        }
     }
     StorageError::Sqlite {
         path: path.display().to_string(),
@@ -321,7 +361,58 @@ impl Catalogue {
         Ok(Catalogue {
             conn: Mutex::new(conn),
             path: path.to_path_buf(),
+            unpersisted: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// Asks the fault plans (tests) whether the database may be written now; SQLite's own
+    /// writes cannot be intercepted, so every writing method asks first.
+    fn check_writable(&self) -> Result<()> {
+        super::faults::check_write(&self.path, 0)
+            .map_err(|e| StorageError::from_io(&self.path, e))
+    }
+
+    fn unpersisted(&self) -> MutexGuard<'_, HashMap<String, FinalState>> {
+        self.unpersisted
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Runs whose final state is held in memory because writing it failed.
+    pub fn unpersisted_ids(&self) -> Vec<String> {
+        self.unpersisted().keys().cloned().collect()
+    }
+
+    /// Tries again to write every final state held in memory; returns how many are still
+    /// unwritten, or the first failure (the others are still tried).
+    pub fn retry_unpersisted(&self) -> Result<usize> {
+        let pending: Vec<(String, FinalState)> = self
+            .unpersisted()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        let mut first_error = None;
+        for (id, fin) in pending {
+            match self.write_final(&id, &fin) {
+                Ok(()) => {
+                    let mut held = self.unpersisted();
+                    // A newer final state may have replaced the one just written.
+                    if held.get(&id) == Some(&fin) {
+                        held.remove(&id);
+                    }
+                }
+                Err(StorageError::NotFound { .. }) => {
+                    self.unpersisted().remove(&id);
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        match first_error {
+            Some(e) => Err(e),
+            None => Ok(self.unpersisted().len()),
+        }
     }
 
     /// The database file, for messages and for placing run folders next to it.
@@ -350,6 +441,7 @@ impl Catalogue {
         let first = check_opt_time("first_pattern_unix_s", rec.first_pattern_unix_s)?;
         let done = check_count("patterns_done", rec.patterns_done)?;
         let total = check_count("patterns_total", rec.patterns_total)?;
+        self.check_writable()?;
         let conn = self.conn();
         let inserted = conn.execute(
             &format!(
@@ -413,11 +505,48 @@ impl Catalogue {
 
     /// The run with this id, if there is one.
     pub fn get(&self, id: &str) -> Result<Option<RunRecord>> {
-        self.query_one("id", id)
+        let mut rec = self.query_one("id", id)?;
+        if let Some(r) = rec.as_mut() {
+            if let Some(fin) = self.unpersisted().get(id) {
+                fin.apply(r);
+            }
+        }
+        Ok(rec)
     }
 
     /// Newest first (by created time, then id), at most `limit`, optionally one state only.
     pub fn list(&self, limit: usize, state: Option<RunState>) -> Result<Vec<RunRecord>> {
+        let held: HashMap<String, FinalState> = self.unpersisted().clone();
+        if held.is_empty() {
+            return self.list_stored(limit, state);
+        }
+        // Rows whose final state is held in memory may be listed under their stored state
+        // (fetch enough to make up for them) or missing from the stored ones (fetch them).
+        let mut rows = self.list_stored(limit.saturating_add(held.len()), state)?;
+        for r in rows.iter_mut() {
+            if let Some(fin) = held.get(&r.id) {
+                fin.apply(r);
+            }
+        }
+        rows.retain(|r| state.is_none_or(|s| r.state == s));
+        for (id, fin) in &held {
+            if state.is_none_or(|s| fin.state == s) && !rows.iter().any(|r| &r.id == id) {
+                if let Some(mut r) = self.query_one("id", id)? {
+                    fin.apply(&mut r);
+                    rows.push(r);
+                }
+            }
+        }
+        rows.sort_by(|a, b| {
+            b.created_unix_s
+                .total_cmp(&a.created_unix_s)
+                .then_with(|| b.id.cmp(&a.id))
+        });
+        rows.truncate(limit);
+        Ok(rows)
+    }
+
+    fn list_stored(&self, limit: usize, state: Option<RunState>) -> Result<Vec<RunRecord>> {
         let limit = i64::try_from(limit).unwrap_or(i64::MAX);
         let raws = {
             let conn = self.conn();
@@ -448,6 +577,7 @@ impl Catalogue {
     /// Sets the state; Running also sets started_unix_s (if unset); a terminal state sets finished_unix_s. NotFound for unknown id.
     pub fn set_state(&self, id: &str, state: RunState, at_unix_s: f64) -> Result<()> {
         let at = check_time("at_unix_s", at_unix_s)?;
+        self.check_writable()?;
         let changed = self
             .conn()
             .execute(
@@ -480,6 +610,7 @@ impl Catalogue {
     /// `at_unix_s` is kept as the time of the first stored pattern (the latency clients feel).
     pub fn set_progress(&self, id: &str, done: u64, total: u64, at_unix_s: f64) -> Result<()> {
         let at = check_time("at_unix_s", at_unix_s)?;
+        self.check_writable()?;
         let done = check_count("patterns_done", done)?;
         let total = check_count("patterns_total", total)?;
         let changed = self
@@ -497,7 +628,8 @@ impl Catalogue {
         self.found(id, changed)
     }
 
-    /// Terminal state with its error and summary in one transaction.
+    /// Terminal state with its error and summary in one transaction (see
+    /// [`Catalogue::finish_with`]).
     pub fn finish(
         &self,
         id: &str,
@@ -506,24 +638,67 @@ impl Catalogue {
         summary: Option<&serde_json::Value>,
         at_unix_s: f64,
     ) -> Result<()> {
-        if !state.is_terminal() {
+        self.finish_with(
+            id,
+            &FinalState {
+                state,
+                error: error.cloned(),
+                summary: summary.cloned(),
+                finished_unix_s: at_unix_s,
+                patterns_done: None,
+            },
+        )
+    }
+
+    /// Records how run `id` ended, in one transaction. When the write fails for a reason of
+    /// the disk (full, I/O, SQLite), the final state is still held in memory, served by
+    /// [`get`](Self::get), [`list`](Self::list) and [`count_by_state`](Self::count_by_state),
+    /// and written by [`retry_unpersisted`](Self::retry_unpersisted); the error is returned so
+    /// the caller can report it.
+    pub fn finish_with(&self, id: &str, fin: &FinalState) -> Result<()> {
+        if !fin.state.is_terminal() {
             return Err(StorageError::invalid(format!(
-                "run {id} cannot finish in state `{state}`, which is not terminal"
+                "run {id} cannot finish in state `{}`, which is not terminal",
+                fin.state
             )));
         }
-        let at = check_time("at_unix_s", at_unix_s)?;
+        check_time("finished_unix_s", fin.finished_unix_s)?;
+        if let Some(done) = fin.patterns_done {
+            check_count("patterns_done", done)?;
+        }
+        match self.write_final(id, fin) {
+            Ok(()) => {
+                self.unpersisted().remove(id);
+                Ok(())
+            }
+            Err(e @ (StorageError::NotFound { .. } | StorageError::Invalid { .. })) => Err(e),
+            Err(e) => {
+                self.unpersisted().insert(id.to_owned(), fin.clone());
+                Err(e)
+            }
+        }
+    }
+
+    fn write_final(&self, id: &str, fin: &FinalState) -> Result<()> {
+        self.check_writable()?;
+        let done = fin
+            .patterns_done
+            .map(|d| check_count("patterns_done", d))
+            .transpose()?;
         let mut conn = self.conn();
         let tx = conn.transaction().map_err(|e| self.err(e))?;
         let changed = tx
             .execute(
-                "UPDATE runs SET state = ?1, error = ?2, summary = ?3, finished_unix_s = ?4 \
+                "UPDATE runs SET state = ?1, error = ?2, summary = ?3, finished_unix_s = ?4, \
+                 patterns_done = COALESCE(?6, patterns_done) \
                  WHERE id = ?5",
                 params![
-                    state.as_str(),
-                    error.map(json_text),
-                    summary.map(json_text),
-                    at,
-                    id
+                    fin.state.as_str(),
+                    fin.error.as_ref().map(json_text),
+                    fin.summary.as_ref().map(json_text),
+                    fin.finished_unix_s,
+                    id,
+                    done,
                 ],
             )
             .map_err(|e| self.err(e))?;
@@ -534,6 +709,7 @@ impl Catalogue {
     /// At start-up: every run left queued or running by a previous process (crash, kill -9) becomes interrupted (finished now); returns their ids.
     pub fn mark_unfinished_interrupted(&self, at_unix_s: f64) -> Result<Vec<String>> {
         let at = check_time("at_unix_s", at_unix_s)?;
+        self.check_writable()?;
         let mut conn = self.conn();
         let tx = conn.transaction().map_err(|e| self.err(e))?;
         let ids = {
@@ -582,6 +758,22 @@ impl Catalogue {
                 .map_err(|e| StorageError::corrupt(&self.path, e))?;
             if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == state) {
                 slot.1 = u64::try_from(n).unwrap_or(0);
+            }
+        }
+        // A final state held in memory moves its run from the stored state to the true one.
+        let held: Vec<(String, RunState)> = self
+            .unpersisted()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.state))
+            .collect();
+        for (id, state) in held {
+            if let Some(stored) = self.query_one("id", &id)? {
+                if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == stored.state) {
+                    slot.1 = slot.1.saturating_sub(1);
+                }
+                if let Some(slot) = counts.iter_mut().find(|(s, _)| *s == state) {
+                    slot.1 += 1;
+                }
             }
         }
         Ok(counts)

@@ -133,10 +133,12 @@ impl ChunkWriter {
             .open(&path)
             .map_err(|e| StorageError::io(&path, e))?;
         let header = file_header(cells_u64, bins_u64);
-        file.write_all(&header)
-            .map_err(|e| StorageError::io(&path, e))?;
+        super::faults::check_write(&path, header.len() as u64)
+            .and_then(|()| file.write_all(&header))
+            .map_err(|e| StorageError::from_io(&path, e))?;
         // sync_all, not sync_data: the file's size and existence are metadata too.
-        file.sync_all().map_err(|e| StorageError::io(&path, e))?;
+        file.sync_all()
+            .map_err(|e| StorageError::from_io(&path, e))?;
         sync_dir(dir)?;
         Ok(ChunkWriter {
             file,
@@ -230,9 +232,8 @@ impl ChunkWriter {
         chunk.extend_from_slice(&crc.to_le_bytes());
         chunk.extend_from_slice(&self.payload);
 
-        let written = self
-            .file
-            .seek(SeekFrom::Start(self.end))
+        let written = super::faults::check_write(&self.path, chunk.len() as u64)
+            .and_then(|()| self.file.seek(SeekFrom::Start(self.end)))
             .and_then(|_| self.file.write_all(&chunk))
             .and_then(|()| self.file.sync_data());
         if let Err(e) = written {
@@ -241,7 +242,7 @@ impl ChunkWriter {
             if let Err(cut) = self.file.set_len(self.end) {
                 self.broken = Some(format!("{e}; truncating back also failed: {cut}"));
             }
-            return Err(StorageError::io(&self.path, e));
+            return Err(StorageError::from_io(&self.path, e));
         }
         self.end += chunk.len() as u64;
         self.durable += u64::from(count);
@@ -258,7 +259,7 @@ impl ChunkWriter {
 
 /// Makes a new directory entry durable: without it the file may vanish after a power cut even
 /// though its data was synced.
-fn sync_dir(dir: &Path) -> Result<()> {
+pub(crate) fn sync_dir(dir: &Path) -> Result<()> {
     #[cfg(unix)]
     {
         File::open(dir)

@@ -14,9 +14,16 @@
 
 pub mod catalogue;
 pub mod chunks;
+pub mod faults;
+pub mod files;
+pub mod npy;
 
-pub use catalogue::{is_valid_run_id, new_run_id, now_unix_s, Catalogue, RunRecord, RunState};
+pub use catalogue::{
+    is_valid_run_id, new_run_id, now_unix_s, Catalogue, FinalState, RunRecord, RunState,
+};
 pub use chunks::{read_chunks, ChunkRead, ChunkWriter, CHUNK_FILE};
+pub use faults::{free_bytes, FaultPlan};
+pub use files::{write_atomic, AtomicFile};
 
 use std::path::Path;
 
@@ -38,6 +45,28 @@ pub enum StorageError {
         path: String,
         /// What the operating system reported.
         message: String,
+    },
+    /// The file system is full (`ENOSPC`): the write to this file could not be made.
+    #[error("{path}: {message}")]
+    NoSpace {
+        /// The file that could not be written.
+        path: String,
+        /// What the operating system reported ("No space left on device").
+        message: String,
+    },
+    /// Free space fell below the configured reserve; the daemon stops writing before the disk
+    /// is full, so the catalogue and the results still fit.
+    #[error(
+        "{path}: {free_bytes} bytes free, below the reserve of {reserve_bytes} bytes \
+         (storage.reserve_bytes)"
+    )]
+    Reserve {
+        /// The data directory.
+        path: String,
+        /// Free bytes measured.
+        free_bytes: u64,
+        /// The configured reserve.
+        reserve_bytes: u64,
     },
     /// A stored file does not have the expected structure (bad header, unknown version,
     /// wrong cells or bins, undecodable catalogue row).
@@ -79,6 +108,8 @@ impl StorageError {
         match self {
             StorageError::Sqlite { .. } => "storage-sqlite",
             StorageError::Io { .. } => "storage-io",
+            StorageError::NoSpace { .. } => "storage-no-space",
+            StorageError::Reserve { .. } => "storage-reserve",
             StorageError::Corrupt { .. } => "storage-corrupt",
             StorageError::Invalid { .. } => "storage-invalid",
             StorageError::DuplicateIdempotencyKey { .. } => "duplicate-idempotency-key",
@@ -90,6 +121,34 @@ impl StorageError {
         StorageError::Io {
             path: path.display().to_string(),
             message: e.to_string(),
+        }
+    }
+
+    /// An I/O failure on `path`, with a full file system recognised as [`StorageError::NoSpace`].
+    pub fn from_io(path: &Path, e: std::io::Error) -> Self {
+        let path = path.display().to_string();
+        if e.kind() == std::io::ErrorKind::StorageFull {
+            StorageError::NoSpace {
+                path,
+                message: e.to_string(),
+            }
+        } else {
+            StorageError::Io {
+                path,
+                message: e.to_string(),
+            }
+        }
+    }
+
+    /// The file or directory the error concerns, when it names one.
+    pub fn path(&self) -> Option<&str> {
+        match self {
+            StorageError::Sqlite { path, .. }
+            | StorageError::Io { path, .. }
+            | StorageError::NoSpace { path, .. }
+            | StorageError::Reserve { path, .. }
+            | StorageError::Corrupt { path, .. } => Some(path),
+            _ => None,
         }
     }
 
@@ -127,6 +186,20 @@ mod tests {
                 StorageError::io(Path::new("/d/x"), "denied"),
                 "storage-io",
                 "/d/x",
+            ),
+            (
+                StorageError::from_io(Path::new("/d/h.npy"), faults::no_space_error()),
+                "storage-no-space",
+                "/d/h.npy: No space left on device",
+            ),
+            (
+                StorageError::Reserve {
+                    path: "/d".into(),
+                    free_bytes: 10,
+                    reserve_bytes: 20,
+                },
+                "storage-reserve",
+                "storage.reserve_bytes",
             ),
             (
                 StorageError::corrupt(Path::new("/d/h.chunks"), "bad magic"),
