@@ -668,19 +668,37 @@ impl RunManager {
                 return;
             }
         };
-        {
+        let spec_written = {
             let mut slot = self.inner.rig_slot.lock().await;
             if let Some(r) = rig {
                 *slot = Some(r);
             }
-            if let Some(r) = slot.as_ref() {
+            match slot.as_ref() {
                 // The spec records every device's self-description at the start of the run.
-                let mut spec = prepared.spec.clone();
-                spec.devices = serde_json::to_value(r.describe()).unwrap_or_default();
-                if let Err(e) = write_json_atomic(&dir.join("spec.json"), &spec) {
-                    tracing::error!(run = %id, "{e}");
+                Some(r) => {
+                    let mut spec = prepared.spec.clone();
+                    spec.devices = serde_json::to_value(r.describe()).unwrap_or_default();
+                    write_json_atomic(&dir.join("spec.json"), &spec)
                 }
+                None => Ok(()),
             }
+        };
+        if let Err(e) = spec_written {
+            // Without its spec the run's data could never be reconstructed: stop before the
+            // laser is armed.
+            self.storage_failed(&id, &e);
+            let safety = self.make_safe_slot().await;
+            if backend != Backend::Hardware {
+                let taken = self.inner.rig_slot.lock().await.take();
+                drop(taken);
+                drop(emulated);
+            }
+            let error = durability::storage_run_error("write_spec", &e, None);
+            self.finish_run(&id, &events, Ending::Failed(error), None);
+            let _ = safe.send(Some(safety.clone()));
+            let _ = done.send(Some(safety));
+            self.set_active(None);
+            return;
         }
 
         let sink = DaemonSink {
@@ -889,6 +907,10 @@ impl RunManager {
     ) {
         let state = ending.state();
         let error = ending.error().and_then(|e| serde_json::to_value(e).ok());
+        // With results written, the run's progress is the rows its arrays hold.
+        let patterns_done = summary
+            .and_then(|s| s.get("patterns_completed"))
+            .and_then(|n| n.as_u64());
         self.record_final(
             id,
             &storage::FinalState {
@@ -896,7 +918,7 @@ impl RunManager {
                 error: error.clone(),
                 summary: summary.cloned(),
                 finished_unix_s: storage::now_unix_s(),
-                patterns_done: None,
+                patterns_done,
             },
         );
         self.inner
@@ -1135,11 +1157,6 @@ impl DaemonSink {
                 self.manager.storage_failed(&self.id, &e);
                 durability::storage_run_error("update_catalogue", &e, Some(durable))
             })?;
-        // Checked at every chunk: the run stops while the reserve still holds the catalogue's
-        // and the results' last writes.
-        self.manager
-            .check_reserve()
-            .map_err(|e| durability::storage_run_error("check_free_space", &e, Some(durable)))?;
         if let Ok(Some(view)) = self.manager.view(&self.id) {
             self.events.publish(
                 "progress",
@@ -1162,6 +1179,17 @@ impl Drop for DaemonSink {
 
 impl PatternSink for DaemonSink {
     fn pattern(&mut self, _m: usize, bits: &[u64], h: &Histogram) -> Result<(), RunError> {
+        // The first histogram is stored at once, so followers see the run start measuring.
+        let chunk_due = self.writer.durable() == 0
+            || self.writer.pending() + 1 >= CHUNK_MAX_PATTERNS
+            || self.last_flush.elapsed() >= CHUNK_MAX_AGE;
+        if chunk_due {
+            // Checked at every chunk, before this pattern is taken: the run stops while the
+            // reserve still holds the last chunk, the catalogue's and the results' writes.
+            self.manager.check_reserve().map_err(|e| {
+                durability::storage_run_error("check_free_space", &e, Some(h.pattern))
+            })?;
+        }
         self.writer
             .append(bits, &h.counts, h.saturated)
             .map_err(|e| RunError {
@@ -1180,11 +1208,7 @@ impl PatternSink for DaemonSink {
             data.counts.extend_from_slice(&h.counts);
             data.saturated.push(h.saturated);
         }
-        // The first histogram is stored at once, so followers see the run start measuring.
-        if self.writer.durable() == 0
-            || self.writer.pending() >= CHUNK_MAX_PATTERNS
-            || self.last_flush.elapsed() >= CHUNK_MAX_AGE
-        {
+        if chunk_due {
             // A synchronous fsync inside the engine: a few milliseconds every quarter second,
             // and the pattern must not count as done before it is on disk.
             self.flush()?;
@@ -1262,12 +1286,13 @@ pub fn request_digest(request: &serde_json::Value) -> String {
     format!("{:08x}", crc32fast::hash(request.to_string().as_bytes()))
 }
 
-fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), String> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text + "\n")
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| format!("{}: {e}", path.display()))
+fn write_json_atomic(
+    path: &Path,
+    value: &impl Serialize,
+) -> Result<(), storage::StorageError> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| storage::StorageError::invalid(format!("{}: {e}", path.display())))?;
+    storage::write_atomic(path, (text + "\n").as_bytes())
 }
 
 fn load_scene_file(data_dir: &Path) -> Option<Scene> {

@@ -872,6 +872,56 @@ mod tests {
     }
 
     #[test]
+    fn a_final_state_that_cannot_be_written_is_served_from_memory_until_a_retry_stores_it() {
+        use crate::storage::faults::{clear, inject, FaultPlan};
+        let (dir, cat) = open_temp();
+        for (i, id) in ["r-a", "r-b", "r-c"].iter().enumerate() {
+            cat.insert(&record(id, 10.0 + i as f64)).unwrap();
+        }
+        cat.set_state("r-b", RunState::Running, 11.5).unwrap();
+        cat.set_progress("r-b", 40, 128, 11.6).unwrap();
+        inject(dir.path(), FaultPlan::no_space_on_file("runs.db"));
+        assert_eq!(
+            cat.set_progress("r-b", 50, 128, 11.7).unwrap_err().kind(),
+            "storage-no-space"
+        );
+        let fin = FinalState {
+            state: RunState::Failed,
+            error: Some(json!({"message": "runs.db: No space left on device"})),
+            summary: None,
+            finished_unix_s: 12.0,
+            patterns_done: Some(40),
+        };
+        let e = cat.finish_with("r-b", &fin).unwrap_err();
+        assert_eq!(e.kind(), "storage-no-space");
+        assert!(e.to_string().contains("runs.db"), "{e}");
+        // Every read tells the truth although the database still says running.
+        let got = cat.get("r-b").unwrap().unwrap();
+        assert_eq!((got.state, got.finished_unix_s), (RunState::Failed, Some(12.0)));
+        assert_eq!(got.error, fin.error);
+        let running = cat.list(10, Some(RunState::Running)).unwrap();
+        assert!(running.is_empty(), "{running:?}");
+        let failed = cat.list(10, Some(RunState::Failed)).unwrap();
+        assert_eq!(failed.len(), 1);
+        let all: Vec<String> = cat.list(2, None).unwrap().into_iter().map(|r| r.id).collect();
+        assert_eq!(all, ["r-c", "r-b"]);
+        let counts = cat.count_by_state().unwrap();
+        let n = |st: RunState| counts.iter().find(|(s, _)| *s == st).unwrap().1;
+        assert_eq!((n(RunState::Running), n(RunState::Failed)), (0, 1));
+        assert_eq!(cat.unpersisted_ids(), ["r-b"]);
+        // Still full: the retry fails and keeps it.
+        assert!(cat.retry_unpersisted().is_err());
+        assert_eq!(cat.unpersisted_ids().len(), 1);
+        clear(dir.path());
+        assert_eq!(cat.retry_unpersisted().unwrap(), 0);
+        drop(cat);
+        let reopened = Catalogue::open(&dir.path().join("runs.db")).unwrap();
+        let got = reopened.get("r-b").unwrap().unwrap();
+        assert_eq!((got.state, got.patterns_done), (RunState::Failed, 40));
+        assert_eq!(got.error, fin.error);
+    }
+
+    #[test]
     fn catalogue_is_send_and_sync() {
         fn assert_send_sync<T: Send + Sync>() {}
         assert_send_sync::<Catalogue>();
