@@ -91,7 +91,9 @@ async fn assert_cleanly_ended(d: &Daemon, data: &Path, id: &str) {
         last.event
     );
     assert_eq!(last.data["state"], "failed", "{:?}", last.data);
-    let r = d.post_json(&format!("/v1/runs/{id}/cancel"), &json!({})).await;
+    let r = d
+        .post_json(&format!("/v1/runs/{id}/cancel"), &json!({}))
+        .await;
     let p = problem(r, 409, "run-finished").await;
     assert_eq!(p["state"], "failed", "{p}");
     let m = metrics(d).await;
@@ -159,8 +161,11 @@ async fn a_chunk_write_that_fails_ends_the_run_failed_naming_the_file() {
     assert!(!folder.join("histograms.npy.tmp").exists());
     let m = metrics(&d).await;
     assert!(
-        metric_value(&m, "r3dcgi_storage_failures_total{file=\"histograms.chunks\"}")
-            .is_some_and(|n| n >= 1.0),
+        metric_value(
+            &m,
+            "r3dcgi_storage_failures_total{file=\"histograms.chunks\"}"
+        )
+        .is_some_and(|n| n >= 1.0),
         "{m}"
     );
     assert!(
@@ -170,7 +175,10 @@ async fn a_chunk_write_that_fails_ends_the_run_failed_naming_the_file() {
     );
     // The chunks stored before the fault are intact.
     let stored = read_chunks(&folder).expect("chunks");
-    assert!(stored.patterns >= 5 && stored.damage.is_none(), "{stored:?}");
+    assert!(
+        stored.patterns >= 5 && stored.damage.is_none(),
+        "{stored:?}"
+    );
     assert_cleanly_ended(&d, &data, &id).await;
     d.stop().await;
 }
@@ -202,7 +210,10 @@ async fn a_catalogue_that_cannot_be_written_still_shows_the_truth_and_stores_it_
     let h = d.get(&format!("/v1/runs/{id}/histograms.npy")).await;
     assert_eq!(h.status(), StatusCode::OK);
     let rows = npy_rows(&h.bytes().await.expect("body"), 1024 * 4);
-    assert_eq!(Some(rows as u64), run["summary"]["patterns_completed"].as_u64());
+    assert_eq!(
+        Some(rows as u64),
+        run["summary"]["patterns_completed"].as_u64()
+    );
     // A new run cannot be recorded while the catalogue is full.
     let r = d
         .post_json(
@@ -214,8 +225,11 @@ async fn a_catalogue_that_cannot_be_written_still_shows_the_truth_and_stores_it_
     assert!(p["detail"].as_str().is_some(), "{p}");
     let m = metrics(&d).await;
     assert!(
-        metric_value(&m, "r3dcgi_storage_failures_total{file=\"catalogue.sqlite\"}")
-            .is_some_and(|n| n >= 1.0),
+        metric_value(
+            &m,
+            "r3dcgi_storage_failures_total{file=\"catalogue.sqlite\"}"
+        )
+        .is_some_and(|n| n >= 1.0),
         "{m}"
     );
     let id2 = id.clone();
@@ -254,12 +268,22 @@ async fn a_run_that_does_not_fit_is_refused_and_one_below_the_reserve_stops_clea
     // 70 MB free, 64 MiB of it reserved: a run estimated at a few megabytes does not fit.
     inject(&data, FaultPlan::free_space(reserve + 1_000_000));
     let body = json!({"layout": retina(), "sampling_ratio": 2.0});
-    let p = problem(d.post_json("/v1/runs", &body).await, 507, "insufficient-storage").await;
+    let p = problem(
+        d.post_json("/v1/runs", &body).await,
+        507,
+        "insufficient-storage",
+    )
+    .await;
     let detail = p["detail"].as_str().expect("detail");
     assert!(detail.contains("storage.reserve_bytes"), "{detail}");
-    assert!(detail.contains(&(reserve + 1_000_000).to_string()), "{detail}");
+    assert!(
+        detail.contains(&(reserve + 1_000_000).to_string()),
+        "{detail}"
+    );
     assert_eq!(
-        d.get_json("/v1/runs").await["runs"].as_array().map(Vec::len),
+        d.get_json("/v1/runs").await["runs"]
+            .as_array()
+            .map(Vec::len),
         Some(0),
         "a refused run leaves nothing behind"
     );
@@ -359,13 +383,22 @@ async fn recovery_after_a_restart_is_retried_until_it_succeeds_and_reports_what_
     let d = Daemon::start(c).await;
     let run = d.get_json(&format!("/v1/runs/{id}")).await;
     assert_eq!(run["state"], "interrupted", "{run}");
-    let message = run["error"]["message"].as_str().expect("an error that says why");
-    assert!(message.contains("daemon restarted during the run"), "{message}");
+    let message = run["error"]["message"]
+        .as_str()
+        .expect("an error that says why");
+    assert!(
+        message.contains("daemon restarted during the run"),
+        "{message}"
+    );
     assert!(
         message.contains("failed") && message.contains("histograms.npy"),
         "{message}"
     );
-    assert_eq!(run["progress"]["done"].as_u64(), Some(survivors as u64), "{run}");
+    assert_eq!(
+        run["progress"]["done"].as_u64(),
+        Some(survivors as u64),
+        "{run}"
+    );
     problem(
         d.get(&format!("/v1/runs/{id}/histograms.npy")).await,
         404,
@@ -401,7 +434,10 @@ async fn recovery_after_a_restart_is_retried_until_it_succeeds_and_reports_what_
     );
     let h = d.get(&format!("/v1/runs/{id}/histograms.npy")).await;
     assert_eq!(h.status(), StatusCode::OK);
-    assert_eq!(npy_rows(&h.bytes().await.expect("body"), 1024 * 4), survivors);
+    assert_eq!(
+        npy_rows(&h.bytes().await.expect("body"), 1024 * 4),
+        survivors
+    );
     let cells = read_chunks(&run_folder(&data, &id)).expect("chunks").cells;
     let p = d.get(&format!("/v1/runs/{id}/patterns.npy")).await;
     assert_eq!(npy_rows(&p.bytes().await.expect("body"), cells), survivors);

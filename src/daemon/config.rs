@@ -794,7 +794,10 @@ saturation_counts_per_bin = 65535
         .expect("parses");
         c.validate().expect("valid");
         assert_eq!(c.storage.reserve_bytes, 0);
-        assert_eq!(c.storage.recovery_retry(), std::time::Duration::from_millis(500));
+        assert_eq!(
+            c.storage.recovery_retry(),
+            std::time::Duration::from_millis(500)
+        );
         for bad in ["0", "-1", "1e9", "nan"] {
             let c = Config::from_toml_str(&format!("[storage]\nrecovery_retry_s = {bad}\n"), "t")
                 .expect("parses");
@@ -803,6 +806,13 @@ saturation_counts_per_bin = 65535
         }
         let e = Config::from_toml_str("[storage]\nreserve = 1\n", "t").expect_err("unknown");
         assert!(e.to_string().contains("reserve"), "{e}");
+    }
+
+    #[test]
+    fn the_deploy_example_documents_the_storage_defaults() {
+        let c = Config::from_toml_str(include_str!("../../deploy/r3dcgi.toml"), "deploy")
+            .expect("parses");
+        assert_eq!(c.storage, StorageConfig::default());
     }
 
     #[test]

@@ -148,7 +148,9 @@ impl Metrics {
             .unwrap_or("data-dir")
             .trim_end_matches(".tmp")
             .to_owned();
-        self.storage_failures.get_or_create(&FileLabel { file }).inc();
+        self.storage_failures
+            .get_or_create(&FileLabel { file })
+            .inc();
     }
 
     /// Sets the per-state gauge from catalogue counts.

@@ -381,6 +381,17 @@ impl RunManager {
         }
     }
 
+    /// Clears the active run if it is `id`.
+    fn clear_active(&self, id: &str) {
+        let mut active = match self.inner.active.lock() {
+            Ok(a) => a,
+            Err(p) => p.into_inner(),
+        };
+        if active.as_ref().is_some_and(|a| a.id == id) {
+            *active = None;
+        }
+    }
+
     fn set_active(&self, run: Option<ActiveRun>) {
         match self.inner.active.lock() {
             Ok(mut a) => *a = run,
@@ -623,7 +634,7 @@ impl RunManager {
             };
             let _ = safe.send(Some(safety.clone()));
             let _ = done.send(Some(safety));
-            self.set_active(None);
+            self.clear_active(&id);
             return;
         }
         self.publish_state(&id, &events, false);
@@ -664,7 +675,7 @@ impl RunManager {
                 self.finish_run(&id, &events, Ending::Failed(error), None);
                 let _ = safe.send(Some(safety.clone()));
                 let _ = done.send(Some(safety));
-                self.set_active(None);
+                self.clear_active(&id);
                 return;
             }
         };
@@ -697,7 +708,7 @@ impl RunManager {
             self.finish_run(&id, &events, Ending::Failed(error), None);
             let _ = safe.send(Some(safety.clone()));
             let _ = done.send(Some(safety));
-            self.set_active(None);
+            self.clear_active(&id);
             return;
         }
 
@@ -819,7 +830,7 @@ impl RunManager {
         self.finish_run(&id, &events, ending, summary.as_ref());
         tracing::info!(run = %id, state = state.as_str(), "run ended");
         let _ = done.send(Some(safety));
-        self.set_active(None);
+        self.clear_active(&id);
     }
 
     /// After an engine failure that left no outcome: make the rig safe and recover what storage
@@ -921,6 +932,9 @@ impl RunManager {
                 patterns_done,
             },
         );
+        // Ended in the catalogue (or in memory) means no longer active: a request that reads
+        // the end must find the instrument free.
+        self.clear_active(id);
         self.inner
             .metrics
             .runs_finished
@@ -954,12 +968,15 @@ impl RunManager {
                 .into(),
             pattern: None,
         };
-        if self.view(id).ok().flatten().is_none_or(|v| !v.state.is_terminal()) {
+        if self
+            .view(id)
+            .ok()
+            .flatten()
+            .is_none_or(|v| !v.state.is_terminal())
+        {
             self.finish_run(id, &events, Ending::Failed(error), None);
         }
-        if self.active_id().as_deref() == Some(id) {
-            self.set_active(None);
-        }
+        self.clear_active(id);
     }
 
     fn publish_state(&self, id: &str, events: &RunEvents, terminal: bool) {
@@ -1267,6 +1284,10 @@ fn config_snapshot(config: &Config) -> serde_json::Value {
             "max_pulse_energy_j": config.laser.max_pulse_energy_j,
         },
         "layouts": {"max_cells": config.layouts.max_cells},
+        "storage": {
+            "reserve_bytes": config.storage.reserve_bytes,
+            "recovery_retry_s": config.storage.recovery_retry_s,
+        },
         "auth": {"tokens": config.auth.tokens.len(), "open_reads": config.auth.open_reads},
         "safety": {
             "emission_permitted": config.safety.emission_permitted_for(config.backend),
@@ -1286,10 +1307,7 @@ pub fn request_digest(request: &serde_json::Value) -> String {
     format!("{:08x}", crc32fast::hash(request.to_string().as_bytes()))
 }
 
-fn write_json_atomic(
-    path: &Path,
-    value: &impl Serialize,
-) -> Result<(), storage::StorageError> {
+fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), storage::StorageError> {
     let text = serde_json::to_string_pretty(value)
         .map_err(|e| storage::StorageError::invalid(format!("{}: {e}", path.display())))?;
     storage::write_atomic(path, (text + "\n").as_bytes())

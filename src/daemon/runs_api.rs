@@ -591,7 +591,7 @@ async fn serve_file(
         let check = path.clone();
         let checked = tokio::task::spawn_blocking(move || storage::npy::check_npy_file(&check))
             .await
-            .unwrap_or_else(|_| Ok(()));
+            .unwrap_or(Ok(()));
         if let Err(e) = checked {
             if path.exists() {
                 tracing::warn!(run = %id, "not serving {}: {e}", path.display());

@@ -368,8 +368,7 @@ impl Catalogue {
     /// Asks the fault plans (tests) whether the database may be written now; SQLite's own
     /// writes cannot be intercepted, so every writing method asks first.
     fn check_writable(&self) -> Result<()> {
-        super::faults::check_write(&self.path, 0)
-            .map_err(|e| StorageError::from_io(&self.path, e))
+        super::faults::check_write(&self.path, 0).map_err(|e| StorageError::from_io(&self.path, e))
     }
 
     fn unpersisted(&self) -> MutexGuard<'_, HashMap<String, FinalState>> {
@@ -897,13 +896,21 @@ mod tests {
         assert!(e.to_string().contains("runs.db"), "{e}");
         // Every read tells the truth although the database still says running.
         let got = cat.get("r-b").unwrap().unwrap();
-        assert_eq!((got.state, got.finished_unix_s), (RunState::Failed, Some(12.0)));
+        assert_eq!(
+            (got.state, got.finished_unix_s),
+            (RunState::Failed, Some(12.0))
+        );
         assert_eq!(got.error, fin.error);
         let running = cat.list(10, Some(RunState::Running)).unwrap();
         assert!(running.is_empty(), "{running:?}");
         let failed = cat.list(10, Some(RunState::Failed)).unwrap();
         assert_eq!(failed.len(), 1);
-        let all: Vec<String> = cat.list(2, None).unwrap().into_iter().map(|r| r.id).collect();
+        let all: Vec<String> = cat
+            .list(2, None)
+            .unwrap()
+            .into_iter()
+            .map(|r| r.id)
+            .collect();
         assert_eq!(all, ["r-c", "r-b"]);
         let counts = cat.count_by_state().unwrap();
         let n = |st: RunState| counts.iter().find(|(s, _)| *s == st).unwrap().1;

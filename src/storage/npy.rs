@@ -32,7 +32,11 @@ pub fn declared_len(prefix: &[u8]) -> std::result::Result<u64, String> {
             let b = prefix
                 .get(8..12)
                 .ok_or_else(|| "header length cut short".to_owned())?;
-            (prefix[6], 12, u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+            (
+                prefix[6],
+                12,
+                u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize,
+            )
         }
         v => return Err(format!("unknown .npy format version {v}")),
     };

@@ -378,3 +378,41 @@ fn recover_folder_with_reason(
     storage::write_atomic(&dir.join("summary.json"), (text + "\n").as_bytes())?;
     Ok((summary, error))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn failed_and_interrupted_endings_always_carry_a_reason() {
+        let shutdown = Ending::of_outcome(RunStatus::Interrupted, None, 12);
+        assert_eq!(shutdown.state(), RunState::Interrupted);
+        let e = shutdown.error().expect("a reason");
+        assert_eq!(e.kind, RunErrorKind::Interrupted);
+        assert!(
+            e.message.contains("shut down") && e.message.contains("12"),
+            "{e:?}"
+        );
+        let failed = Ending::of_outcome(RunStatus::Failed, None, 3);
+        assert_eq!(failed.state(), RunState::Failed);
+        assert!(failed.error().is_some());
+        let given = storage_run_error(
+            "write_chunk",
+            &StorageError::from_io(Path::new("/d/h.chunks"), storage::faults::no_space_error()),
+            Some(4),
+        );
+        let kept = Ending::of_outcome(RunStatus::Failed, Some(given.clone()), 4);
+        assert_eq!(kept.error(), Some(&given));
+        assert_eq!(given.kind.as_str(), "storage-no-space");
+        assert!(given
+            .message
+            .contains("/d/h.chunks: No space left on device"));
+        assert!(Ending::of_outcome(RunStatus::Succeeded, None, 9)
+            .error()
+            .is_none());
+        assert_eq!(
+            Ending::of_outcome(RunStatus::Cancelled, None, 9).state(),
+            RunState::Cancelled
+        );
+    }
+}
