@@ -454,11 +454,17 @@ impl RunManager {
         }));
         std::fs::create_dir_all(&dir)
             .map_err(|e| StartError::Folder(format!("{}: {e}", dir.display())))?;
+        // A run that could not be created leaves no folder behind.
+        let discard = |e: storage::StorageError| {
+            let _ = std::fs::remove_dir_all(&dir);
+            StartError::Storage(e)
+        };
         let writer = ChunkWriter::create(
             &dir,
             prepared.layout.len(),
             prepared.plan.bins.bins as usize,
-        )?;
+        )
+        .map_err(discard)?;
         let now = storage::now_unix_s();
         let record = RunRecord {
             id: id.clone(),
@@ -475,7 +481,7 @@ impl RunManager {
             summary: None,
             first_pattern_unix_s: None,
         };
-        self.inner.catalogue.insert(&record)?;
+        self.inner.catalogue.insert(&record).map_err(discard)?;
         let prepared = Arc::new(prepared);
         let control = RunControl::new();
         let (done_tx, done_rx) = watch::channel(None);
