@@ -10,7 +10,7 @@
 
 mod durability;
 
-pub use durability::Ending;
+pub use durability::{run_shape, Ending};
 
 use super::config::Config;
 use super::events::RunEvents;
