@@ -28,6 +28,14 @@ pub struct DeviceErrorLabel {
     pub kind: String,
 }
 
+/// Label of a storage failure: the file's name (its last path component, never the run's
+/// folder, so the number of series stays bounded).
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+pub struct FileLabel {
+    /// `histograms.chunks`, `catalogue.sqlite`, `histograms.npy`, ...
+    pub file: String,
+}
+
 /// Labels of a request latency sample.
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RequestLabel {
@@ -89,6 +97,8 @@ pub struct Metrics {
     pub connections_open: Gauge,
     /// Connections the daemon closed itself, by reason.
     pub connections_closed: Family<CloseReasonLabel, Counter>,
+    /// Writes that failed (full disk, I/O error), by file name.
+    pub storage_failures: Family<FileLabel, Counter>,
 }
 
 fn latency_histogram() -> Histogram {
@@ -109,6 +119,7 @@ impl Default for Metrics {
         let make_safe_total = Counter::default();
         let runs_deleted = Family::<ReasonLabel, Counter>::default();
         let safety_unsafe = Gauge::default();
+        let storage_failures = Family::<FileLabel, Counter>::default();
         registry.register("runs", "Runs in the catalogue by state", runs.clone());
         registry.register(
             "runs_finished",
@@ -174,6 +185,11 @@ impl Default for Metrics {
                 reason: reason.to_owned(),
             });
         }
+        registry.register(
+            "storage_failures",
+            "Writes to the data directory that failed (full disk, I/O error), by file name",
+            storage_failures.clone(),
+        );
         Self {
             registry,
             auth_failures,
@@ -187,6 +203,7 @@ impl Default for Metrics {
             make_safe_total,
             runs_deleted,
             safety_unsafe,
+            storage_failures,
         }
     }
 }
@@ -226,6 +243,19 @@ impl Metrics {
             .get_or_create(&CloseReasonLabel {
                 reason: reason.to_owned(),
             })
+            .inc();
+    }
+
+    /// Counts one failed write to the file at `path` (labelled by its name only).
+    pub fn storage_failure(&self, path: &str) {
+        let file = std::path::Path::new(path)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("data-dir")
+            .trim_end_matches(".tmp")
+            .to_owned();
+        self.storage_failures
+            .get_or_create(&FileLabel { file })
             .inc();
     }
 

@@ -248,6 +248,12 @@ pub enum ApiError {
         /// Its state.
         state: String,
     },
+    /// The run would not fit in the data directory's free space minus the reserve.
+    #[error("insufficient storage: {message}")]
+    InsufficientStorage {
+        /// What the run needs and what is free.
+        message: String,
+    },
     /// Storage failed.
     #[error("storage failed: {message}")]
     Storage {
@@ -293,6 +299,7 @@ impl ApiError {
             ApiError::LimitExceeded { .. } => "limit-exceeded",
             ApiError::RunActive { .. } => "run-active",
             ApiError::Storage { .. } => "storage",
+            ApiError::InsufficientStorage { .. } => "insufficient-storage",
             ApiError::Internal { .. } => "internal",
         }
     }
@@ -335,6 +342,7 @@ impl ApiError {
             ApiError::Storage { .. } | ApiError::Internal { .. } => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
+            ApiError::InsufficientStorage { .. } => StatusCode::INSUFFICIENT_STORAGE,
         }
     }
 
@@ -368,6 +376,7 @@ impl ApiError {
             ApiError::LimitExceeded { .. } => "Limit exceeded",
             ApiError::RunActive { .. } => "Run active",
             ApiError::Storage { .. } => "Storage failure",
+            ApiError::InsufficientStorage { .. } => "Insufficient storage",
             ApiError::Internal { .. } => "Internal error",
         }
     }

@@ -8,6 +8,10 @@
 //! still make the rig safe. Histograms go to storage as they arrive; a run counts a pattern done
 //! only once its chunk is on disk.
 
+mod durability;
+
+pub use durability::{run_shape, Ending};
+
 use super::config::Config;
 use super::events::RunEvents;
 use super::hardware::HardwareDevices;
@@ -73,6 +77,9 @@ pub enum StartError {
     /// Writing the run folder failed.
     #[error("{0}")]
     Folder(String),
+    /// The run's estimated size does not fit in the free space minus the reserve.
+    #[error("{0}")]
+    InsufficientStorage(String),
 }
 
 /// A validated run, ready to start.
@@ -337,6 +344,8 @@ struct Inner {
     /// created, so concurrent retries of one request cannot both miss the lookup.
     idempotency_lock: tokio::sync::Mutex<()>,
     latch: SafetyLatch,
+    /// Runs left unfinished by a previous process whose recovery failed on a write; retried.
+    recovering: Mutex<Vec<String>>,
 }
 
 /// The run manager; cheap to clone.
@@ -378,26 +387,6 @@ impl RunManager {
             message: e.to_string(),
         })?;
         let catalogue = Catalogue::open(&config.data_dir.join("catalogue.sqlite"))?;
-        let recovered = catalogue.mark_unfinished_interrupted(storage::now_unix_s())?;
-        for id in &recovered {
-            let dir = runs_dir.join(id);
-            match recover_folder(&dir) {
-                Ok(summary) => {
-                    let summary = serde_json::to_value(&summary).ok();
-                    let _ = catalogue.finish(
-                        id,
-                        RunState::Interrupted,
-                        None,
-                        summary.as_ref(),
-                        storage::now_unix_s(),
-                    );
-                    tracing::warn!(run = %id, "run was left unfinished by the previous process: marked interrupted, its stored histograms kept");
-                }
-                Err(e) => {
-                    tracing::warn!(run = %id, "run was left unfinished; its data could not be recovered: {e}");
-                }
-            }
-        }
         let scene = load_scene_file(&config.data_dir).unwrap_or_else(|| {
             Scene::builtin("paper").unwrap_or_else(|_| Scene {
                 name: "empty".into(),
@@ -408,7 +397,7 @@ impl RunManager {
         let hardware = (config.backend == Backend::Hardware)
             .then(|| devices.unwrap_or_else(|| HardwareDevices::start(&config.devices)));
         let (shutting_down, _) = watch::channel(false);
-        Ok(Self {
+        let manager = Self {
             inner: Arc::new(Inner {
                 config: config.clone(),
                 runs_dir,
@@ -424,8 +413,12 @@ impl RunManager {
                 create_lock: tokio::sync::Mutex::new(()),
                 idempotency_lock: tokio::sync::Mutex::new(()),
                 latch: SafetyLatch::open(&config.data_dir, metrics.safety_unsafe.clone()),
+                recovering: Mutex::new(Vec::new()),
             }),
-        })
+        };
+        manager.recover_unfinished();
+        manager.spawn_storage_retries();
+        Ok(manager)
     }
 
     /// The latched unsafe state, if latched.
@@ -491,6 +484,17 @@ impl RunManager {
         }
     }
 
+    /// Clears the active run if it is `id`.
+    fn clear_active(&self, id: &str) {
+        let mut active = match self.inner.active.lock() {
+            Ok(a) => a,
+            Err(p) => p.into_inner(),
+        };
+        if active.as_ref().is_some_and(|a| a.id == id) {
+            *active = None;
+        }
+    }
+
     fn set_active(&self, run: Option<ActiveRun>) {
         match self.inner.active.lock() {
             Ok(mut a) => *a = run,
@@ -542,6 +546,7 @@ impl RunManager {
             return Err(StartError::ShuttingDown);
         }
         self.check_rig_free()?;
+        self.check_free_space(&plan.prepared)?;
         let id = storage::new_run_id();
         let dir = self.run_dir(&id);
         let mut prepared = plan.prepared;
@@ -552,11 +557,17 @@ impl RunManager {
         }));
         std::fs::create_dir_all(&dir)
             .map_err(|e| StartError::Folder(format!("{}: {e}", dir.display())))?;
+        // A run that could not be created leaves no folder behind.
+        let discard = |e: storage::StorageError| {
+            let _ = std::fs::remove_dir_all(&dir);
+            StartError::Storage(e)
+        };
         let writer = ChunkWriter::create(
             &dir,
             prepared.layout.len(),
             prepared.plan.bins.bins as usize,
-        )?;
+        )
+        .map_err(discard)?;
         let now = storage::now_unix_s();
         let record = RunRecord {
             id: id.clone(),
@@ -574,7 +585,7 @@ impl RunManager {
             first_pattern_unix_s: None,
             kept: false,
         };
-        self.inner.catalogue.insert(&record)?;
+        self.inner.catalogue.insert(&record).map_err(discard)?;
         let prepared = Arc::new(prepared);
         let control = RunControl::new();
         let (done_tx, done_rx) = watch::channel(None);
@@ -599,10 +610,18 @@ impl RunManager {
         self.events(&id)
             .publish("state", state_payload(&view), false);
         let manager = self.clone();
-        tokio::spawn(async move {
+        let task_id = id.clone();
+        let task = tokio::spawn(async move {
             manager
-                .run_task(id, prepared, control, live, writer, (safe_tx, done_tx))
+                .run_task(task_id, prepared, control, live, writer, (safe_tx, done_tx))
                 .await;
+        });
+        // Whatever ends the run's task, a panic included, the run must not stay active.
+        let watcher = self.clone();
+        tokio::spawn(async move {
+            if task.await.is_err() {
+                watcher.run_task_died(&id).await;
+            }
         });
         Ok(view)
     }
@@ -715,7 +734,21 @@ impl RunManager {
         let events = self.events(&id);
         let now = storage::now_unix_s();
         if let Err(e) = self.inner.catalogue.set_state(&id, RunState::Running, now) {
-            tracing::error!(run = %id, "catalogue: {e}");
+            // Nothing has moved yet: the run ends here rather than measure what it could not
+            // record.
+            self.storage_failed(&id, &e);
+            let error = durability::storage_run_error("set_state", &e, None);
+            self.finish_run(&id, &events, Ending::Failed(error), None);
+            let safety = SafetyReport {
+                laser_disarmed: true,
+                dmd_parked: true,
+                at_unix_s: storage::now_unix_s(),
+                errors: vec!["no rig was opened".into()],
+            };
+            let _ = safe.send(Some(safety.clone()));
+            let _ = done.send(Some(safety));
+            self.clear_active(&id);
+            return;
         }
         self.publish_state(&id, &events, false);
         tracing::info!(run = %id, patterns = prepared.plan.patterns, "run started");
@@ -752,28 +785,46 @@ impl RunManager {
                     at_unix_s: storage::now_unix_s(),
                     errors: vec!["no rig was opened".into()],
                 };
-                self.finish_run(&id, &events, RunState::Failed, Some(&error), None);
+                self.finish_run(&id, &events, Ending::Failed(error), None);
                 let _ = safe.send(Some(safety.clone()));
                 // The slot is free before anyone waiting for the end hears of it, so what they
                 // do next (a new POST) is judged on the ended state.
-                self.set_active(None);
+                self.clear_active(&id);
                 let _ = done.send(Some(safety));
                 return;
             }
         };
-        {
+        let spec_written = {
             let mut slot = self.inner.rig_slot.lock().await;
             if let Some(r) = rig {
                 *slot = Some(r);
             }
-            if let Some(r) = slot.as_ref() {
+            match slot.as_ref() {
                 // The spec records every device's self-description at the start of the run.
-                let mut spec = prepared.spec.clone();
-                spec.devices = serde_json::to_value(r.describe()).unwrap_or_default();
-                if let Err(e) = write_json_atomic(&dir.join("spec.json"), &spec) {
-                    tracing::error!(run = %id, "{e}");
+                Some(r) => {
+                    let mut spec = prepared.spec.clone();
+                    spec.devices = serde_json::to_value(r.describe()).unwrap_or_default();
+                    write_json_atomic(&dir.join("spec.json"), &spec)
                 }
+                None => Ok(()),
             }
+        };
+        if let Err(e) = spec_written {
+            // Without its spec the run's data could never be reconstructed: stop before the
+            // laser is armed.
+            self.storage_failed(&id, &e);
+            let safety = self.make_safe_slot().await;
+            if backend != Backend::Hardware {
+                let taken = self.inner.rig_slot.lock().await.take();
+                drop(taken);
+                drop(emulated);
+            }
+            let error = durability::storage_run_error("write_spec", &e, None);
+            self.finish_run(&id, &events, Ending::Failed(error), None);
+            let _ = safe.send(Some(safety.clone()));
+            let _ = done.send(Some(safety));
+            self.clear_active(&id);
+            return;
         }
 
         let sink = DaemonSink {
@@ -838,6 +889,13 @@ impl RunManager {
                 outcome.error = Some(e);
             }
         }
+        // The summary carries the same reason as the catalogue.
+        let ending = Ending::of_outcome(
+            outcome.status,
+            outcome.error.clone(),
+            outcome.histograms.len() as u64,
+        );
+        outcome.error = ending.error().cloned();
         if let Some(e) = &outcome.error {
             self.inner.metrics.device_error(&e.device, e.kind.as_str());
         }
@@ -872,26 +930,21 @@ impl RunManager {
             (outcome, summary)
         })
         .await;
-        let (state, error, summary) = match written {
-            Ok((outcome, Ok(summary))) => (
-                state_of(outcome.status),
-                outcome.error.clone(),
-                serde_json::to_value(&summary).ok(),
-            ),
-            Ok((outcome, Err(e))) => (
-                RunState::Failed,
-                Some(outcome.error.clone().unwrap_or(RunError {
+        let (ending, summary) = match written {
+            Ok((_, Ok(summary))) => (ending, serde_json::to_value(&summary).ok()),
+            Ok((outcome, Err(e))) => {
+                self.results_failed(&id, &e);
+                let reason = outcome.error.clone().unwrap_or(RunError {
                     device: "storage".into(),
                     operation: "write_results".into(),
                     kind: RunErrorKind::from(&e),
                     message: e.to_string(),
                     pattern: None,
-                })),
-                None,
-            ),
+                });
+                (Ending::Failed(reason), None)
+            }
             Err(_) => (
-                RunState::Failed,
-                Some(RunError {
+                Ending::Failed(RunError {
                     device: "engine".into(),
                     operation: "write_results".into(),
                     kind: RunErrorKind::Panic,
@@ -903,11 +956,12 @@ impl RunManager {
             ),
         };
         drop(live);
-        self.finish_run(&id, &events, state, error.as_ref(), summary.as_ref());
+        let state = ending.state();
+        self.finish_run(&id, &events, ending, summary.as_ref());
         tracing::info!(run = %id, state = state.as_str(), "run ended");
         // The slot is free before anyone waiting for the end (a safety stop, a cancel) hears of
         // it, so what they do next is judged on the ended state.
-        self.set_active(None);
+        self.clear_active(&id);
         let _ = done.send(Some(safety));
     }
 
@@ -984,22 +1038,35 @@ impl RunManager {
         }
     }
 
+    /// The one place a run ends: its final state (with the reason, for a failure or an
+    /// interruption) goes to the catalogue, or is held in memory when the catalogue cannot be
+    /// written, and the final `state` event ends its followers' streams either way.
     fn finish_run(
         &self,
         id: &str,
         events: &RunEvents,
-        state: RunState,
-        error: Option<&RunError>,
+        ending: Ending,
         summary: Option<&serde_json::Value>,
     ) {
-        let error = error.and_then(|e| serde_json::to_value(e).ok());
-        if let Err(e) =
-            self.inner
-                .catalogue
-                .finish(id, state, error.as_ref(), summary, storage::now_unix_s())
-        {
-            tracing::error!(run = %id, "catalogue: {e}");
-        }
+        let state = ending.state();
+        let error = ending.error().and_then(|e| serde_json::to_value(e).ok());
+        // With results written, the run's progress is the rows its arrays hold.
+        let patterns_done = summary
+            .and_then(|s| s.get("patterns_completed"))
+            .and_then(|n| n.as_u64());
+        self.record_final(
+            id,
+            &storage::FinalState {
+                state,
+                error: error.clone(),
+                summary: summary.cloned(),
+                finished_unix_s: storage::now_unix_s(),
+                patterns_done,
+            },
+        );
+        // Ended in the catalogue (or in memory) means no longer active: a request that reads
+        // the end must find the instrument free.
+        self.clear_active(id);
         self.inner
             .metrics
             .runs_finished
@@ -1007,7 +1074,41 @@ impl RunManager {
                 state: state.as_str().to_owned(),
             })
             .inc();
-        self.publish_state(id, events, true);
+        match self.view(id) {
+            Ok(Some(view)) => events.publish("state", state_payload(&view), true),
+            // The catalogue cannot even be read: the followers still learn how the run ended.
+            _ => events.publish(
+                "state",
+                serde_json::json!({"id": id, "state": state, "progress": null, "error": error}),
+                true,
+            ),
+        }
+    }
+
+    /// The run's task ended without finishing the run (a panic outside the engine): the rig is
+    /// made safe and the run failed, so it does not stay active.
+    async fn run_task_died(&self, id: &str) {
+        tracing::error!(run = %id, "the run's task ended unexpectedly (a bug): making the rig safe");
+        let _ = self.make_safe_slot().await;
+        let events = self.events(id);
+        let error = RunError {
+            device: "engine".into(),
+            operation: "run".into(),
+            kind: RunErrorKind::Panic,
+            message: "the run's task ended unexpectedly (a bug); the rig was made safe and the \
+                      stored histograms kept"
+                .into(),
+            pattern: None,
+        };
+        if self
+            .view(id)
+            .ok()
+            .flatten()
+            .is_none_or(|v| !v.state.is_terminal())
+        {
+            self.finish_run(id, &events, Ending::Failed(error), None);
+        }
+        self.clear_active(id);
     }
 
     fn publish_state(&self, id: &str, events: &RunEvents, terminal: bool) {
@@ -1274,12 +1375,9 @@ impl DaemonSink {
             return Ok(());
         }
         let before = self.writer.durable();
-        let durable = self.writer.flush().map_err(|e| RunError {
-            device: "storage".into(),
-            operation: "write_chunk".into(),
-            kind: RunErrorKind::from(&e),
-            message: e.to_string(),
-            pattern: Some(before),
+        let durable = self.writer.flush().map_err(|e| {
+            self.manager.storage_failed(&self.id, &e);
+            durability::storage_run_error("write_chunk", &e, Some(before))
         })?;
         self.last_flush = Instant::now();
         self.manager
@@ -1287,12 +1385,16 @@ impl DaemonSink {
             .metrics
             .patterns_acquired
             .inc_by(durable.saturating_sub(before));
-        let _ = self.manager.inner.catalogue.set_progress(
-            &self.id,
-            durable,
-            self.total,
-            storage::now_unix_s(),
-        );
+        // Progress that cannot be recorded fails the run like a chunk that cannot be written:
+        // otherwise the catalogue would keep showing a stale figure for a run still going.
+        self.manager
+            .inner
+            .catalogue
+            .set_progress(&self.id, durable, self.total, storage::now_unix_s())
+            .map_err(|e| {
+                self.manager.storage_failed(&self.id, &e);
+                durability::storage_run_error("update_catalogue", &e, Some(durable))
+            })?;
         if let Ok(Some(view)) = self.manager.view(&self.id) {
             self.events.publish(
                 "progress",
@@ -1315,6 +1417,17 @@ impl Drop for DaemonSink {
 
 impl PatternSink for DaemonSink {
     fn pattern(&mut self, _m: usize, bits: &[u64], h: &Histogram) -> Result<(), RunError> {
+        // The first histogram is stored at once, so followers see the run start measuring.
+        let chunk_due = self.writer.durable() == 0
+            || self.writer.pending() + 1 >= CHUNK_MAX_PATTERNS
+            || self.last_flush.elapsed() >= CHUNK_MAX_AGE;
+        if chunk_due {
+            // Checked at every chunk, before this pattern is taken: the run stops while the
+            // reserve still holds the last chunk, the catalogue's and the results' writes.
+            self.manager.check_reserve().map_err(|e| {
+                durability::storage_run_error("check_free_space", &e, Some(h.pattern))
+            })?;
+        }
         self.writer
             .append(bits, &h.counts, h.saturated)
             .map_err(|e| RunError {
@@ -1333,11 +1446,7 @@ impl PatternSink for DaemonSink {
             data.counts.extend_from_slice(&h.counts);
             data.saturated.push(h.saturated);
         }
-        // The first histogram is stored at once, so followers see the run start measuring.
-        if self.writer.durable() == 0
-            || self.writer.pending() >= CHUNK_MAX_PATTERNS
-            || self.last_flush.elapsed() >= CHUNK_MAX_AGE
-        {
+        if chunk_due {
             // A synchronous fsync inside the engine: a few milliseconds every quarter second,
             // and the pattern must not count as done before it is on disk.
             self.flush()?;
@@ -1365,15 +1474,6 @@ fn note_unconfirmed_disarm(outcome: &mut AcquisitionOutcome, reason: &str) {
             });
         }
         None => {}
-    }
-}
-
-fn state_of(status: RunStatus) -> RunState {
-    match status {
-        RunStatus::Succeeded => RunState::Succeeded,
-        RunStatus::Failed => RunState::Failed,
-        RunStatus::Interrupted => RunState::Interrupted,
-        RunStatus::Cancelled => RunState::Cancelled,
     }
 }
 
@@ -1428,6 +1528,10 @@ fn config_snapshot(config: &Config) -> serde_json::Value {
             "max_pulse_energy_j": config.laser.max_pulse_energy_j,
         },
         "layouts": {"max_cells": config.layouts.max_cells},
+        "storage": {
+            "reserve_bytes": config.storage.reserve_bytes,
+            "recovery_retry_s": config.storage.recovery_retry_s,
+        },
         "auth": {"tokens": config.auth.tokens.len(), "open_reads": config.auth.open_reads},
         "safety": {
             "emission_permitted": config.safety.emission_permitted_for(config.backend),
@@ -1447,12 +1551,10 @@ pub fn request_digest(request: &serde_json::Value) -> String {
     format!("{:08x}", crc32fast::hash(request.to_string().as_bytes()))
 }
 
-fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), String> {
-    let text = serde_json::to_string_pretty(value).map_err(|e| e.to_string())?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text + "\n")
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| format!("{}: {e}", path.display()))
+fn write_json_atomic(path: &Path, value: &impl Serialize) -> Result<(), storage::StorageError> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| storage::StorageError::invalid(format!("{}: {e}", path.display())))?;
+    storage::write_atomic(path, (text + "\n").as_bytes())
 }
 
 fn load_scene_file(data_dir: &Path) -> Option<Scene> {
@@ -1471,7 +1573,8 @@ fn load_scene_file(data_dir: &Path) -> Option<Scene> {
 
 /// Turns a folder a crashed process left behind into a readable run folder: the histograms of
 /// every complete chunk become `patterns.npy`/`histograms.npy`, then the results are computed.
-pub fn recover_folder(dir: &Path) -> Result<run::Summary, String> {
-    run::materialize_chunks(dir).map_err(|e| e.to_string())?;
-    run::reconstruct_folder(dir, None, None).map_err(|e| e.to_string())
+/// Only complete chunks become rows, and every array is written whole or not at all.
+pub fn recover_folder(dir: &Path) -> Result<run::Summary, crate::Error> {
+    run::materialize_chunks(dir)?;
+    run::reconstruct_folder(dir, None, None)
 }
