@@ -158,12 +158,17 @@ fn raise_own_file_limit(wanted: u64) {
     );
 }
 
-/// A request with a deadline; the answer's status and how long it took.
+/// A request with a deadline of [`PRIORITY_DEADLINE`]; the answer's status and how long it took.
 async fn timed(req: reqwest::RequestBuilder) -> (u16, Duration) {
+    timed_within(req, PRIORITY_DEADLINE).await
+}
+
+/// A request with a deadline; the answer's status and how long it took.
+async fn timed_within(req: reqwest::RequestBuilder, deadline: Duration) -> (u16, Duration) {
     let t = Instant::now();
-    let r = tokio::time::timeout(PRIORITY_DEADLINE, req.send())
+    let r = tokio::time::timeout(deadline, req.send())
         .await
-        .unwrap_or_else(|_| panic!("no answer within {PRIORITY_DEADLINE:?}"))
+        .unwrap_or_else(|_| panic!("no answer within {deadline:?}"))
         .expect("request");
     (r.status().as_u16(), t.elapsed())
 }
@@ -335,7 +340,14 @@ async fn at_the_cap_the_oldest_idle_connection_makes_room_and_streams_are_kept()
     for _ in 0..12 {
         held.push(TcpStream::connect(addr_of(&d)).await.expect("connect"));
     }
-    let (status, took) = timed(d.client.post(d.url("/v1/safety/stop")).bearer_auth(TOKEN)).await;
+    // A safety stop during a run answers once the run is recorded ended, its partial results
+    // written (issue 14's ordering), so its time is the run's end, not the connection's: this
+    // test is about getting a connection at all, hence the longer deadline.
+    let (status, took) = timed_within(
+        d.client.post(d.url("/v1/safety/stop")).bearer_auth(TOKEN),
+        WAIT,
+    )
+    .await;
     assert_eq!(status, 200);
     eprintln!("safety stop at a cap of 4 with 12 held: {took:?}");
     let (status, _) = timed(d.client.get(d.url("/v1/health"))).await;

@@ -915,6 +915,12 @@ impl RunManager {
                 note_unconfirmed_disarm(&mut outcome, &reason);
             }
         }
+        // The catalogue's reason carries the latch note too, word for word as the summary's.
+        let ending = Ending::of_outcome(
+            outcome.status,
+            outcome.error.clone(),
+            outcome.histograms.len() as u64,
+        );
         let _ = safe.send(Some(safety.clone()));
         // Results are CPU work and file I/O: off the async threads.
         let results_dir = dir.clone();
