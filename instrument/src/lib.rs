@@ -196,6 +196,8 @@ const DETECTOR_KEYS: [&str; 5] = [
     "jitter_sigma_ps",
     "saturation_counts_per_bin",
 ];
+/// Keys of the `receiver` section.
+const RECEIVER_KEYS: [&str; 1] = ["aperture_diameter_mm"];
 /// Keys of an instrument document's top level.
 pub const TOP_LEVEL_KEYS: [&str; 4] = ["laser", "receiver", "detector", "time_offset_ns"];
 
@@ -418,6 +420,79 @@ const JITTER_PS: Range = Range::closed(0.0, 1e6, "ps");
 /// One millisecond either way: far beyond any cable or trigger delay, short of nonsense.
 const TIME_OFFSET_NS: Range = Range::closed(-1e6, 1e6, "ns");
 
+impl Range {
+    /// This range as JSON Schema keywords of a number.
+    fn schema(self, description: &str) -> Value {
+        let low = if self.open_low {
+            "exclusiveMinimum"
+        } else {
+            "minimum"
+        };
+        json!({"type": "number", low: self.lo, "maximum": self.hi, "description": description})
+    }
+}
+
+/// The JSON Schema (2020-12, as OpenAPI 3.1 uses it) of the JSON form
+/// [`Instrument::from_json_value`] reads, built from the same key lists and ranges the parser
+/// checks, so the two cannot disagree: every section and key optional, no other key, and each
+/// number within its range.
+pub fn json_schema() -> Value {
+    let section = |properties: Value, description: &str| {
+        json!({
+            "type": "object",
+            "additionalProperties": false,
+            "properties": properties,
+            "description": description,
+        })
+    };
+    let laser = section(
+        json!({
+            LASER_KEYS[0]: PULSE_ENERGY_J.schema("Energy per pulse, J"),
+            LASER_KEYS[1]: WAVELENGTH_M.schema("Wavelength, m"),
+            LASER_KEYS[2]: PULSE_SIGMA_S.schema("Gaussian standard deviation of the pulse, s"),
+            LASER_KEYS[3]: LENGTH_MM.schema("Beam waist (1/e^2 radius) at the target, mm"),
+            LASER_KEYS[4]: {
+                "type": "array",
+                "items": CENTER_MM.schema("mm"),
+                "minItems": 2,
+                "maxItems": 2,
+                "description": "Beam centre [x, y] in the target plane, mm",
+            },
+        }),
+        "The pulsed source",
+    );
+    let receiver = section(
+        json!({RECEIVER_KEYS[0]: LENGTH_MM.schema("Diameter of the collecting lens, mm")}),
+        "The collection optics",
+    );
+    let detector = section(
+        json!({
+            DETECTOR_KEYS[0]: EFFICIENCY.schema("Probability that an arriving photon is counted"),
+            DETECTOR_KEYS[1]: RATE_HZ.schema("Counts without light, Hz"),
+            DETECTOR_KEYS[2]: RATE_HZ.schema("Counts from background light, Hz"),
+            DETECTOR_KEYS[3]: JITTER_PS.schema("Standard deviation of the timing jitter, ps"),
+            DETECTOR_KEYS[4]: {
+                "type": "integer",
+                "minimum": 1,
+                "maximum": u32::MAX,
+                "description": "Histogram bins clip at this many counts",
+            },
+        }),
+        "The photon counter",
+    );
+    json!({
+        "type": "object",
+        "additionalProperties": false,
+        "properties": {
+            TOP_LEVEL_KEYS[0]: laser,
+            TOP_LEVEL_KEYS[1]: receiver,
+            TOP_LEVEL_KEYS[2]: detector,
+            TOP_LEVEL_KEYS[3]: TIME_OFFSET_NS.schema("Delay of the detector's time zero, ns"),
+        },
+        "description": "An instrument (instrument-file JSON); every section and key is optional, the defaults are the paper's instrument",
+    })
+}
+
 fn number_in(v: &Value, field: &str, range: Range) -> Result<f64, InstrumentError> {
     let Some(x) = v.as_f64() else {
         return Err(wrong_type(field, "a number", v));
@@ -510,7 +585,7 @@ fn parse_laser(value: Option<&Value>) -> Result<Laser, InstrumentError> {
 
 fn parse_receiver(value: Option<&Value>) -> Result<Receiver, InstrumentError> {
     let d = Receiver::default();
-    let s = Section::new(value, "receiver", &["aperture_diameter_mm"])?;
+    let s = Section::new(value, "receiver", &RECEIVER_KEYS)?;
     Ok(Receiver {
         aperture_diameter_mm: s.number(
             "aperture_diameter_mm",

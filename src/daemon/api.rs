@@ -179,6 +179,11 @@ pub struct Devices {
         Problem,
         FieldError,
         runs_api::RunRequest,
+        crate::imaging::layout::LayoutSpec,
+        crate::imaging::patterns::PatternFamily,
+        crate::imaging::recon::Method,
+        runs_api::ResultFile,
+        crate::storage::RunState,
         runs_api::RunCreated,
         runs_api::RunList,
         runs_api::SceneView,
@@ -189,7 +194,7 @@ pub struct Devices {
         calibrations_api::CalibrationList,
         crate::calibration::store::CalibrationListing
     )),
-    modifiers(&BearerSecurity),
+    modifiers(&BearerSecurity, &ClosedLayoutKinds),
     security(("bearer" = [])),
     tags((name = "service", description = "Liveness, readiness, metrics and the API description"),
          (name = "devices", description = "The rig's devices"),
@@ -214,14 +219,150 @@ impl Modify for BearerSecurity {
     }
 }
 
+/// Closes each kind of `LayoutSpec` to unknown fields, as its `#[serde(deny_unknown_fields)]`
+/// does: utoipa marks a struct so, but not the variants of an internally tagged enum.
+struct ClosedLayoutKinds;
+
+impl Modify for ClosedLayoutKinds {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::schema::{AdditionalProperties, Schema};
+        use utoipa::openapi::RefOr;
+        let Some(components) = openapi.components.as_mut() else {
+            return;
+        };
+        if let Some(RefOr::T(Schema::OneOf(kinds))) = components.schemas.get_mut("LayoutSpec") {
+            for kind in &mut kinds.items {
+                if let RefOr::T(Schema::Object(object)) = kind {
+                    object.additional_properties =
+                        Some(Box::new(AdditionalProperties::FreeForm(false)));
+                }
+            }
+        }
+    }
+}
+
+/// The links from an answer that names a resource to the operations on it (OpenAPI 3.1 §4.8.20):
+/// generated clients and stateful fuzzers follow a new run's `id` into its reads and its cancel.
+/// Each entry: the path and method answering, its status, the linked operation id, and the
+/// linked operation's parameter with the answer's value it takes.
+pub const RESOURCE_LINKS: &[(&str, &str, &str, &str, &str, &str)] = &[
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "get_run",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "cancel_run",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "run_events",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "run_preview",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "run_result",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs",
+        "post",
+        "202",
+        "run_slice",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs/{id}",
+        "get",
+        "200",
+        "run_result",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs/{id}",
+        "get",
+        "200",
+        "run_slice_logpolar",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/runs/{id}/cancel",
+        "post",
+        "200",
+        "get_run",
+        "id",
+        "$response.body#/id",
+    ),
+    (
+        "/v1/calibrations",
+        "post",
+        "201",
+        "get_calibration",
+        "id",
+        "$response.body#/id",
+    ),
+];
+
 /// The OpenAPI document as pretty JSON with a final newline: what `r3dcgi serve
 /// --print-openapi` prints and the committed `openapi.json` holds.
 pub fn openapi_json_string() -> String {
-    let mut s = ApiDoc::openapi()
-        .to_pretty_json()
-        .unwrap_or_else(|_| "{}".to_owned());
+    let mut s =
+        serde_json::to_string_pretty(&openapi_document()).unwrap_or_else(|_| "{}".to_owned());
     s.push('\n');
     s
+}
+
+/// The OpenAPI document served and committed: [`ApiDoc`] with [`RESOURCE_LINKS`]. The links are
+/// added to the JSON because utoipa 5 writes a link's `operationId` as `operation_id`, which no
+/// tool reads.
+pub fn openapi_document() -> serde_json::Value {
+    let mut doc = serde_json::to_value(ApiDoc::openapi()).unwrap_or_default();
+    for &(path, method, status, target, parameter, value) in RESOURCE_LINKS {
+        let Some(response) = doc
+            .pointer_mut(&format!(
+                "/paths/{}/{method}/responses/{status}",
+                path.replace('~', "~0").replace('/', "~1")
+            ))
+            .and_then(serde_json::Value::as_object_mut)
+        else {
+            continue;
+        };
+        let links = response
+            .entry("links")
+            .or_insert_with(|| serde_json::json!({}));
+        if let Some(links) = links.as_object_mut() {
+            links.insert(
+                target.to_owned(),
+                serde_json::json!({"operationId": target, "parameters": {parameter: value}}),
+            );
+        }
+    }
+    doc
 }
 
 /// The whole HTTP surface. Layers, outermost first: tracing, the body-size limit (413 before
@@ -527,7 +668,10 @@ pub async fn devices(State(state): State<AppState>) -> Json<Devices> {
     path = "/v1/openapi.json",
     tag = "service",
     security(()),
-    responses((status = 200, description = "The OpenAPI 3.1 description of this API", content_type = "application/json"))
+    responses(
+        (status = 200, description = "The OpenAPI 3.1 description of this API", content_type = "application/json"),
+        (status = 401, description = "A bearer token was given and is not valid (none is needed)", body = Problem, content_type = "application/problem+json")
+    )
 )]
 pub async fn openapi_json() -> Response {
     (

@@ -57,41 +57,49 @@ pub const MAX_DARK_FRAMES: usize = 100_000;
 pub struct CalibrationRequest {
     /// The layout to calibrate, as in a run request (a flat field is per cell: runs of this
     /// layout only can use the calibration).
-    #[schema(value_type = Object)]
     pub layout: LayoutSpec,
     /// Distance of the white panel, m (default 6). On the simulated backends the panel is the
     /// `white-panel` scene at this distance; on hardware the operator has put it there.
     #[serde(default = "default_distance")]
+    #[schema(exclusive_minimum = 0)]
     pub distance_m: f64,
     /// Reflectivity of the panel, 0..1 (default 0.99, a diffuse reflectance standard).
     #[serde(default = "default_reflectivity")]
+    #[schema(exclusive_minimum = 0, maximum = 1)]
     pub reflectivity: f64,
     /// Laser pulses per pattern, and dark-frame exposure in pulse periods (default 1000).
     #[serde(default = "default_pulses")]
+    #[schema(minimum = 1, maximum = 4_294_967_295_u64, format = "uint32")]
     pub pulses_per_pattern: u32,
     /// Panel patterns per cell, rounded up to whole pairs of Hadamard passes (default: one
     /// pair).
     #[serde(default)]
+    #[schema(exclusive_minimum = 0)]
     pub sampling_ratio: Option<f64>,
     /// Dark frames (default 64).
     #[serde(default = "default_dark_frames")]
+    #[schema(minimum = 1, maximum = 100_000)]
     pub dark_frames: usize,
     /// Pulse repetition rate, Hz (default 10000).
     #[serde(default = "default_rate")]
+    #[schema(exclusive_minimum = 0, maximum = 1e7)]
     pub repetition_rate_hz: f64,
     /// Histogram bins (default 1024): use the runs' own time axis.
     #[serde(default = "default_bins")]
+    #[schema(minimum = 1, maximum = 1_048_576)]
     pub bins: u32,
     /// Bin width, ps (default 100).
     #[serde(default = "default_bin_width_ps")]
+    #[schema(exclusive_minimum = 0, maximum = 1e9)]
     pub bin_width_ps: f64,
     /// Start of bin 0 after the pulse, ns (default 0).
     #[serde(default)]
+    #[schema(minimum = 0)]
     pub offset_ns: f64,
     /// The simulated rig's true instrument (instrument-file JSON); default: the simulated
     /// scene's instrument sections, else the nominal `[instrument]`. Refused on hardware.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<Object>)]
+    #[schema(schema_with = crate::run::schema::true_instrument)]
     pub true_instrument: Option<Instrument>,
     /// Seed of the simulated noise (default 1).
     #[serde(default = "default_seed")]
@@ -206,7 +214,10 @@ impl CheckedCalibration {
         let frames = (self.plan.dark_frames + self.plan.panel_patterns) as f64;
         let exposure_s =
             frames * f64::from(self.plan.pulser.pulses_per_trigger) * self.plan.pulser.period_s;
-        Duration::from_secs_f64(exposure_s * CALIBRATION_EXPOSURE_FACTOR)
+        // An exposure too long for a `Duration` (a rate of 5e-324 Hz is an infinite period) gets
+        // the longest deadline rather than a panic.
+        Duration::try_from_secs_f64(exposure_s * CALIBRATION_EXPOSURE_FACTOR)
+            .unwrap_or(CALIBRATION_MAX_DEADLINE)
             .clamp(CALIBRATION_MIN_DEADLINE, CALIBRATION_MAX_DEADLINE)
     }
 }
@@ -288,6 +299,23 @@ pub fn check_request(
     };
     if let Err(e) = bins.validate() {
         errors.push(field("bins", e.to_string()));
+    } else if request.distance_m.is_finite() && request.distance_m > 0.0 {
+        // The panel's return must arrive inside the histogram window, or the panel run sees
+        // only the floor and no estimate can come of it.
+        let round_trip_s = r3dcgi_instrument::round_trip_s(request.distance_m);
+        let window_end_s = bins.offset_s + f64::from(bins.bins) * bins.bin_width_s;
+        if !(bins.offset_s..window_end_s).contains(&round_trip_s) {
+            errors.push(field(
+                "distance_m",
+                format!(
+                    "a panel at {} m returns after {:.3} ns, outside the histogram window {:.3}..{:.3} ns (offset_ns, bins x bin_width_ps)",
+                    request.distance_m,
+                    round_trip_s * 1e9,
+                    bins.offset_s * 1e9,
+                    window_end_s * 1e9
+                ),
+            ));
+        }
     }
     // The panel is lit by the configured laser: its energy must be within the limit.
     if let Err(e) = checked_pulse_energy(&config.instrument, None, &limits) {
@@ -333,8 +361,22 @@ pub fn check_request(
     }
 }
 
-fn calibration_error(e: crate::Error) -> ApiError {
+fn calibration_error(backend: Backend, e: crate::Error) -> ApiError {
     match e {
+        // On a simulated rig nothing can be unplugged or left unarmed: data that allow no
+        // estimate come from the request (a panel too dim or too far for the exposure).
+        crate::Error::Calibration(CalibrationError::Estimate { message })
+            if backend != Backend::Hardware =>
+        {
+            ApiError::InvalidRequest {
+                errors: vec![FieldError {
+                    field: String::new(),
+                    message: format!(
+                        "{message} (the simulated panel run with these settings gives no estimate)"
+                    ),
+                }],
+            }
+        }
         crate::Error::Invalid { field, message } => ApiError::InvalidRequest {
             errors: vec![FieldError { field, message }],
         },
@@ -394,7 +436,7 @@ async fn run_calibration(
             };
             calibrate_simulated_with(&opts, &control, &permit, &mut |_, _, _| {})
                 .await
-                .map_err(calibration_error)?
+                .map_err(|e| calibration_error(config.backend, e))?
         }
         Backend::Hardware => {
             let mut rig = state
@@ -416,7 +458,7 @@ async fn run_calibration(
             };
             let result = calibrate_rig(&mut rig, &opts, &control, &permit, &mut |_, _, _| {}).await;
             state.runs().return_hardware_rig(rig).await;
-            result.map_err(calibration_error)?
+            result.map_err(|e| calibration_error(config.backend, e))?
         }
     };
     let root = store::store_dir(&config.data_dir);
@@ -442,11 +484,12 @@ async fn run_calibration(
     request_body = CalibrationRequest,
     responses(
         (status = 201, description = "Measured and stored; `Location` names it", body = CalibrationListing),
-        (status = 400, description = "Malformed body", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "`malformed-body`: not a JSON object", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "`instrument-busy` (a run or another calibration holds the rig) or `interlock`", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload-too-large`: the body is larger than `max_body_bytes`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid fields, one entry each in `errors`", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`invalid-request`: invalid fields, one entry each in `errors`, including what the schema cannot say (a retina layout needs three of its four sizes; the field must fit the DMD; the configured limits)", body = Problem, content_type = "application/problem+json"),
         (status = 502, description = "`calibration-failed`: a device or the interlock stopped the sequence, or its data allow no estimate; nothing stored", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json"),
         (status = 504, description = "`calibration-timeout`: stopped at its deadline, the rig made safe, nothing stored", body = Problem, content_type = "application/problem+json")
@@ -544,7 +587,7 @@ pub async fn list_calibrations(
     get,
     path = "/v1/calibrations/{id}",
     tag = "calibrations",
-    params(("id" = String, Path, description = "Calibration id")),
+    params(("id" = String, Path, description = "Calibration id", pattern = "^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$")),
     responses(
         (status = 200, description = "Its calibration.json", content_type = "application/json"),
         (status = 400, description = "Not a calibration id", body = Problem, content_type = "application/problem+json"),

@@ -1,5 +1,6 @@
-//! `GET /metrics`: Prometheus text exposition of what an operator watches on a rig — runs by
-//! state, patterns acquired, device errors by kind, request latencies.
+//! `GET /metrics`: what an operator watches on a rig — runs by state, patterns acquired, device
+//! errors by kind, request latencies — in the Prometheus text format (0.0.4), or in OpenMetrics
+//! text (1.0.0) when the scraper's `Accept` prefers it (as Prometheus itself sends it).
 
 use axum::extract::{MatchedPath, Request, State};
 use axum::middleware::Next;
@@ -134,7 +135,7 @@ impl Metrics {
         }
     }
 
-    /// The text exposition format (OpenMetrics text, which Prometheus reads).
+    /// The OpenMetrics text exposition (what `prometheus-client` writes).
     pub fn encode(&self) -> String {
         let mut out = String::new();
         if prometheus_client::encoding::text::encode(&mut out, &self.registry).is_err() {
@@ -142,6 +143,120 @@ impl Metrics {
         }
         out
     }
+
+    /// The exposition in `format`.
+    pub fn encode_as(&self, format: Exposition) -> String {
+        let openmetrics = self.encode();
+        match format {
+            Exposition::OpenMetrics => openmetrics,
+            Exposition::Prometheus => openmetrics_to_prometheus(&openmetrics),
+        }
+    }
+}
+
+/// The two text formats `/metrics` answers in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exposition {
+    /// The Prometheus text format 0.0.4: what `curl`, `promtool check metrics` and older
+    /// scrapers read; the default.
+    Prometheus,
+    /// OpenMetrics text 1.0.0, for a client whose `Accept` prefers it.
+    OpenMetrics,
+}
+
+/// `Content-Type` of the Prometheus text format.
+pub const PROMETHEUS_CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
+/// `Content-Type` of OpenMetrics text.
+pub const OPENMETRICS_CONTENT_TYPE: &str =
+    "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+impl Exposition {
+    /// The format an `Accept` header asks for: OpenMetrics when it names
+    /// `application/openmetrics-text` with a quality above zero and at least that of the
+    /// Prometheus text format (`text/plain`, `text/*`); otherwise, and without the header, the
+    /// Prometheus text format.
+    pub fn for_accept(accept: Option<&str>) -> Self {
+        let Some(accept) = accept else {
+            return Exposition::Prometheus;
+        };
+        let mut openmetrics_q: f32 = 0.0;
+        let mut text_q: f32 = 0.0;
+        for range in accept.split(',') {
+            let mut parts = range.split(';');
+            let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+            let q = parts
+                .filter_map(|p| p.split_once('='))
+                .find(|(k, _)| k.trim().eq_ignore_ascii_case("q"))
+                .and_then(|(_, v)| v.trim().parse::<f32>().ok())
+                .filter(|q| q.is_finite())
+                .unwrap_or(1.0)
+                .clamp(0.0, 1.0);
+            match media.as_str() {
+                "application/openmetrics-text" => openmetrics_q = openmetrics_q.max(q),
+                "text/plain" | "text/*" => text_q = text_q.max(q),
+                _ => {}
+            }
+        }
+        if openmetrics_q > 0.0 && openmetrics_q >= text_q {
+            Exposition::OpenMetrics
+        } else {
+            Exposition::Prometheus
+        }
+    }
+
+    /// The `Content-Type` of this format.
+    pub fn content_type(self) -> &'static str {
+        match self {
+            Exposition::Prometheus => PROMETHEUS_CONTENT_TYPE,
+            Exposition::OpenMetrics => OPENMETRICS_CONTENT_TYPE,
+        }
+    }
+}
+
+/// Rewrites OpenMetrics text as the Prometheus text format 0.0.4. The samples are the same; the
+/// differences are in the metadata: a counter's `# HELP`/`# TYPE` name its samples' full name
+/// (`foo_total`, where OpenMetrics names the family `foo`), `unknown` is `untyped`, and there is
+/// no `# UNIT` line and no `# EOF` terminator (Prometheus text format, "Text format details" of
+/// the exposition-formats documentation; OpenMetrics 1.0 "Counter" and "EOF").
+pub fn openmetrics_to_prometheus(openmetrics: &str) -> String {
+    let counters: Vec<&str> = openmetrics
+        .lines()
+        .filter_map(|l| l.strip_prefix("# TYPE "))
+        .filter_map(|rest| rest.split_once(' '))
+        .filter(|(_, kind)| kind.trim() == "counter")
+        .map(|(name, _)| name)
+        .collect();
+    let mut out = String::with_capacity(openmetrics.len());
+    for line in openmetrics.lines() {
+        if line == "# EOF" || line.starts_with("# UNIT ") {
+            continue;
+        }
+        let meta = ["# HELP ", "# TYPE "]
+            .into_iter()
+            .find_map(|p| line.strip_prefix(p).map(|rest| (p, rest)));
+        match meta {
+            Some((prefix, rest)) => {
+                let (name, tail) = rest.split_once(' ').unwrap_or((rest, ""));
+                let name = if counters.contains(&name) && !name.ends_with("_total") {
+                    format!("{name}_total")
+                } else {
+                    name.to_owned()
+                };
+                let tail = if prefix == "# TYPE " && tail == "unknown" {
+                    "untyped"
+                } else {
+                    tail
+                };
+                out.push_str(prefix);
+                out.push_str(&name);
+                out.push(' ');
+                out.push_str(tail);
+            }
+            None => out.push_str(line),
+        }
+        out.push('\n');
+    }
+    out
 }
 
 /// Middleware: records each request's latency under its route template.
@@ -167,4 +282,58 @@ pub async fn track(
         })
         .observe(started.elapsed().as_secs_f64());
     response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn accept_picks_the_format() {
+        use Exposition::*;
+        for (accept, want) in [
+            (None, Prometheus),
+            (Some("*/*"), Prometheus),
+            (Some("text/plain"), Prometheus),
+            (Some("application/json"), Prometheus),
+            (Some("application/openmetrics-text"), OpenMetrics),
+            (Some("application/openmetrics-text;q=0"), Prometheus),
+            (Some("text/plain;q=0.9, application/openmetrics-text;q=0.5"), Prometheus),
+            // What Prometheus 2.x/3.x sends when it may scrape OpenMetrics.
+            (
+                Some("application/openmetrics-text;version=1.0.0,application/openmetrics-text;version=0.0.1;q=0.75,text/plain;version=0.0.4;q=0.5,*/*;q=0.1"),
+                OpenMetrics,
+            ),
+            (Some("APPLICATION/OpenMetrics-Text; version=1.0.0"), OpenMetrics),
+            (Some("application/openmetrics-text;q=nan"), OpenMetrics),
+        ] {
+            assert_eq!(Exposition::for_accept(accept), want, "{accept:?}");
+        }
+    }
+
+    #[test]
+    fn prometheus_text_names_counters_in_full_and_has_no_eof() {
+        let m = Metrics::default();
+        m.make_safe_total.inc();
+        m.device_error("pulser", "timeout");
+        let open = m.encode_as(Exposition::OpenMetrics);
+        assert!(open.contains("# TYPE r3dcgi_make_safe counter\n"), "{open}");
+        assert!(open.ends_with("# EOF\n"), "{open}");
+        let text = m.encode_as(Exposition::Prometheus);
+        assert!(
+            text.contains("# TYPE r3dcgi_make_safe_total counter\n"),
+            "{text}"
+        );
+        assert!(text.contains("# HELP r3dcgi_make_safe_total "), "{text}");
+        assert!(text.contains("\nr3dcgi_make_safe_total 1\n"), "{text}");
+        assert!(
+            text.contains("r3dcgi_device_errors_total{device=\"pulser\",kind=\"timeout\"} 1"),
+            "{text}"
+        );
+        assert!(text.contains("# TYPE r3dcgi_runs gauge\n"), "{text}");
+        assert!(!text.contains("# EOF"), "{text}");
+        // Every sample survives; only metadata lines change.
+        let samples = |t: &str| t.lines().filter(|l| !l.starts_with('#')).count();
+        assert_eq!(samples(&open), samples(&text));
+    }
 }

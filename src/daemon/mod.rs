@@ -13,6 +13,7 @@ pub mod events;
 pub mod hardware;
 pub mod metrics;
 pub mod problem;
+pub mod query;
 pub mod runs;
 pub mod runs_api;
 

@@ -94,6 +94,14 @@ pub enum ApiError {
         /// The parser's message.
         message: String,
     },
+    /// A query parameter is unknown, repeated, or has a value it does not take.
+    #[error("query parameter `{parameter}`: {message}")]
+    InvalidQuery {
+        /// The parameter.
+        parameter: String,
+        /// What is wrong with it, with the values it takes.
+        message: String,
+    },
     /// One or more fields are invalid.
     #[error("the request has {} invalid field(s): {}", errors.len(), errors.iter().map(|e| format!("{}: {}", e.field, e.message)).collect::<Vec<_>>().join("; "))]
     InvalidRequest {
@@ -235,6 +243,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => "payload-too-large",
             ApiError::UnsupportedMediaType { .. } => "unsupported-media-type",
             ApiError::MalformedBody { .. } => "malformed-body",
+            ApiError::InvalidQuery { .. } => "invalid-query",
             ApiError::InvalidRequest { .. } => "invalid-request",
             ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "instrument-busy",
             ApiError::InvalidCalibrationId { .. } => "invalid-calibration-id",
@@ -266,6 +275,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::MalformedBody { .. }
+            | ApiError::InvalidQuery { .. }
             | ApiError::InvalidRunId { .. }
             | ApiError::InvalidIdempotencyKey { .. }
             | ApiError::InvalidCalibrationId { .. } => StatusCode::BAD_REQUEST,
@@ -303,6 +313,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => "Payload too large",
             ApiError::UnsupportedMediaType { .. } => "Unsupported media type",
             ApiError::MalformedBody { .. } => "Malformed body",
+            ApiError::InvalidQuery { .. } => "Invalid query",
             ApiError::InvalidRequest { .. } => "Invalid request",
             ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "Instrument busy",
             ApiError::InvalidCalibrationId { .. } => "Invalid calibration id",
@@ -346,6 +357,10 @@ impl ApiError {
             instance,
             errors: match self {
                 ApiError::InvalidRequest { errors } => Some(errors.clone()),
+                ApiError::InvalidQuery { parameter, message } => Some(vec![FieldError {
+                    field: parameter.clone(),
+                    message: message.clone(),
+                }]),
                 _ => None,
             },
             active_run: match self {

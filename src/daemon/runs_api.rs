@@ -9,9 +9,9 @@ use crate::run::{
     checked_pulse_energy, prepare_run, Backend, InvalidField, ParsedRunRequest, PreparedRun,
     RunLimits, RunSetup,
 };
-use crate::storage::{self, RunState};
+use crate::storage;
 use axum::body::{Body, Bytes};
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -20,14 +20,13 @@ use r3dcgi_sim::Scene;
 use serde::{Deserialize, Serialize};
 use std::convert::Infallible;
 use std::time::Duration;
-use utoipa::{IntoParams, ToSchema};
+use utoipa::ToSchema;
 
 /// Interval of SSE keep-alive comments: below the idle timeouts of common proxies.
 pub const SSE_KEEP_ALIVE: Duration = Duration::from_secs(15);
 /// Longest accepted `Idempotency-Key`.
 pub const MAX_IDEMPOTENCY_KEY_LEN: usize = 255;
-/// Most runs one `GET /v1/runs` returns.
-pub const MAX_LIST_LIMIT: usize = 1000;
+pub use super::query::{ListQuery, MAX_LIST_LIMIT};
 
 pub use crate::run::RunRequest;
 
@@ -45,15 +44,6 @@ pub struct RunCreated {
 pub struct RunList {
     /// Newest first.
     pub runs: Vec<RunView>,
-}
-
-/// Query of `GET /v1/runs`.
-#[derive(Debug, Clone, Deserialize, IntoParams)]
-pub struct ListQuery {
-    /// Only runs in this state.
-    pub state: Option<String>,
-    /// At most this many (default 100, at most 1000).
-    pub limit: Option<usize>,
 }
 
 /// `GET /v1/sim/scene`.
@@ -212,16 +202,27 @@ fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     let Some(v) = headers.get("idempotency-key") else {
         return Ok(None);
     };
-    let s = v.to_str().map_err(|_| ApiError::InvalidIdempotencyKey {
-        message: "must be printable ASCII".into(),
-    })?;
-    let s = s.trim().trim_matches('"');
-    if s.is_empty() || s.len() > MAX_IDEMPOTENCY_KEY_LEN {
+    // The rule is the header's documented pattern, `^[!-~]{1,255}$`, exactly: what the document
+    // accepts, the server accepts, and nothing else.
+    let bytes = v.as_bytes();
+    if bytes.is_empty()
+        || bytes.len() > MAX_IDEMPOTENCY_KEY_LEN
+        || !bytes.iter().all(|b| (b'!'..=b'~').contains(b))
+    {
         return Err(ApiError::InvalidIdempotencyKey {
-            message: format!("must be 1..={MAX_IDEMPOTENCY_KEY_LEN} characters"),
+            message: format!(
+                "must be 1..={MAX_IDEMPOTENCY_KEY_LEN} visible ASCII characters (no spaces)"
+            ),
         });
     }
-    Ok(Some(s.to_owned()))
+    let s = String::from_utf8_lossy(bytes);
+    // `"abc"` (a structured-field string, as the IETF Idempotency-Key draft writes it) is the
+    // key `abc`.
+    let key = match s.strip_prefix('"').and_then(|t| t.strip_suffix('"')) {
+        Some(inner) if !inner.is_empty() => inner,
+        _ => &s,
+    };
+    Ok(Some(key.to_owned()))
 }
 
 fn storage_error(e: storage::StorageError) -> ApiError {
@@ -252,14 +253,15 @@ fn created(view_id: &str, state: &str) -> Response {
     path = "/v1/runs",
     tag = "runs",
     request_body = RunRequest,
-    params(("Idempotency-Key" = Option<String>, Header, description = "Repeating a request with the same key returns the run it created instead of starting another")),
+    params(("Idempotency-Key" = Option<String>, Header, description = "Repeating a request with the same key returns the run it created instead of starting another. 1 to 255 visible ASCII characters; one pair of surrounding double quotes (a structured-field string) is not part of the key", pattern = "^[!-~]{1,255}$")),
     responses(
         (status = 202, description = "Run accepted; `Location` names it", body = RunCreated),
-        (status = 400, description = "Malformed body or idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "`malformed-body` (not a JSON object) or `invalid-idempotency-key`", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "`instrument-busy` (names the active run) or `interlock`", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload-too-large`: the body is larger than `max_body_bytes`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid fields, one entry each in `errors`; or a reused idempotency key", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`invalid-request`: invalid fields, one entry each in `errors`, including what the schema cannot say (a retina layout needs three of its four sizes; the field must fit the DMD; the configured limits); or `idempotency-key-reused`", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "A device is not connected, or shutting down", body = Problem, content_type = "application/problem+json")
     )
 )]
@@ -331,22 +333,16 @@ pub async fn post_run(
     params(ListQuery),
     responses(
         (status = 200, description = "Runs", body = RunList),
-        (status = 400, description = "Unknown state", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "`invalid-query`: an unknown or repeated parameter, or a value it does not take (named in `errors`)", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn list_runs(
     State(state): State<AppState>,
-    Query(q): Query<ListQuery>,
+    q: ListQuery,
 ) -> Result<Json<RunList>, ApiError> {
-    let filter = match q.state.as_deref() {
-        None => None,
-        Some(s) => Some(
-            s.parse::<RunState>()
-                .map_err(|message| ApiError::MalformedBody { message })?,
-        ),
-    };
-    let limit = q.limit.unwrap_or(100).clamp(1, MAX_LIST_LIMIT);
+    let filter = q.state;
+    let limit = q.limit_or_default();
     let runs = state
         .runs()
         .catalogue()
@@ -382,10 +378,10 @@ fn load_view(state: &AppState, id: &str) -> Result<RunView, ApiError> {
     get,
     path = "/v1/runs/{id}",
     tag = "runs",
-    params(("id" = String, Path, description = "Run id")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$")),
     responses(
         (status = 200, description = "The run", body = RunView),
-        (status = 400, description = "Not a run id", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json")
     )
@@ -402,10 +398,11 @@ pub async fn get_run(
     post,
     path = "/v1/runs/{id}/cancel",
     tag = "runs",
-    params(("id" = String, Path, description = "Run id")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$")),
     responses(
         (status = 200, description = "The run has stopped (state `cancelled`)", body = RunView),
         (status = 202, description = "Cancel requested; the run is still stopping", body = RunView),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The run has already ended", body = Problem, content_type = "application/problem+json")
@@ -453,11 +450,12 @@ fn sse_event(e: &RunEvent) -> Event {
     path = "/v1/runs/{id}/events",
     tag = "runs",
     params(
-        ("id" = String, Path, description = "Run id"),
+        ("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"),
         ("Last-Event-ID" = Option<String>, Header, description = "Resume after this event")
     ),
     responses(
         (status = 200, description = "text/event-stream of `snapshot`, `state` and `progress` events", content_type = "text/event-stream"),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json")
     )
@@ -548,22 +546,86 @@ pub async fn run_events(
         .into_response())
 }
 
-/// Result file names and their content types.
-fn result_file(name: &str) -> Option<(&'static str, String)> {
-    let types = [
-        ("summary.json", "application/json"),
-        ("spec.json", "application/json"),
-        ("histograms.npy", "application/octet-stream"),
-        ("patterns.npy", "application/octet-stream"),
-        ("saturated.npy", "application/octet-stream"),
-        ("depth.png", "image/png"),
-        ("depth.npy", "application/octet-stream"),
-        ("pointcloud.ply", "application/octet-stream"),
+/// The media type of a NumPy `.npy` file: it has no registered one, and it is binary.
+pub const NPY_CONTENT_TYPE: &str = "application/octet-stream";
+/// The media type of the ASCII PLY point cloud (`format ascii 1.0`): it has no registered one,
+/// and it is text.
+pub const PLY_CONTENT_TYPE: &str = "text/plain; charset=utf-8";
+
+/// A result file of a finished run, as `GET /v1/runs/{id}/{file}` names it. One list serves
+/// the router, the document's `file` enum and the `Content-Type` of the answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub enum ResultFile {
+    /// What the run did and measured.
+    #[serde(rename = "summary.json")]
+    Summary,
+    /// What the run was asked to do, resolved.
+    #[serde(rename = "spec.json")]
+    Spec,
+    /// The histograms, one row per pattern.
+    #[serde(rename = "histograms.npy")]
+    Histograms,
+    /// The patterns, one row per pattern.
+    #[serde(rename = "patterns.npy")]
+    Patterns,
+    /// Which histogram bins saturated.
+    #[serde(rename = "saturated.npy")]
+    Saturated,
+    /// The depth map as an image.
+    #[serde(rename = "depth.png")]
+    DepthPng,
+    /// The depth map, metres.
+    #[serde(rename = "depth.npy")]
+    DepthNpy,
+    /// The depth map as an ASCII PLY point cloud.
+    #[serde(rename = "pointcloud.ply")]
+    PointCloud,
+}
+
+impl ResultFile {
+    /// Every result file.
+    pub const ALL: [ResultFile; 8] = [
+        ResultFile::Summary,
+        ResultFile::Spec,
+        ResultFile::Histograms,
+        ResultFile::Patterns,
+        ResultFile::Saturated,
+        ResultFile::DepthPng,
+        ResultFile::DepthNpy,
+        ResultFile::PointCloud,
     ];
-    types
-        .iter()
-        .find(|(n, _)| *n == name)
-        .map(|(n, t)| (*t, (*n).to_owned()))
+
+    /// The file's name in the run folder and in the URL.
+    pub fn name(self) -> &'static str {
+        match self {
+            ResultFile::Summary => "summary.json",
+            ResultFile::Spec => "spec.json",
+            ResultFile::Histograms => "histograms.npy",
+            ResultFile::Patterns => "patterns.npy",
+            ResultFile::Saturated => "saturated.npy",
+            ResultFile::DepthPng => "depth.png",
+            ResultFile::DepthNpy => "depth.npy",
+            ResultFile::PointCloud => "pointcloud.ply",
+        }
+    }
+
+    /// The `Content-Type` it is served with.
+    pub fn content_type(self) -> &'static str {
+        match self {
+            ResultFile::Summary | ResultFile::Spec => "application/json",
+            ResultFile::DepthPng => "image/png",
+            ResultFile::Histograms
+            | ResultFile::Patterns
+            | ResultFile::Saturated
+            | ResultFile::DepthNpy => NPY_CONTENT_TYPE,
+            ResultFile::PointCloud => PLY_CONTENT_TYPE,
+        }
+    }
+
+    /// The result file of this name, if there is one.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
+    }
 }
 
 async fn serve_file(
@@ -610,9 +672,10 @@ async fn serve_file(
     get,
     path = "/v1/runs/{id}/{file}",
     tag = "results",
-    params(("id" = String, Path, description = "Run id"), ("file" = String, Path, description = "Result file name")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"), ("file" = ResultFile, Path, description = "Result file name")),
     responses(
-        (status = 200, description = "The file", content_type = "application/octet-stream"),
+        (status = 200, description = "The file: `.json` as application/json, `.png` as image/png, `.npy` (NumPy arrays) as application/octet-stream, `.ply` (ASCII point cloud) as text/plain", content(("application/json"), ("image/png"), ("application/octet-stream"), ("text/plain; charset=utf-8"))),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run or result", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
@@ -623,10 +686,10 @@ pub async fn run_result(
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     checked_id(&id)?;
-    let Some((content_type, name)) = result_file(&file) else {
+    let Some(result) = ResultFile::from_name(&file) else {
         return Err(ApiError::ResultNotFound { id, name: file });
     };
-    serve_file(&state, &id, &name, content_type, &file).await
+    serve_file(&state, &id, result.name(), result.content_type(), &file).await
 }
 
 /// Slice `k` of a finished run: `{k}.npy` (the Cartesian image, f32) or `{k}.png`.
@@ -634,9 +697,11 @@ pub async fn run_result(
     get,
     path = "/v1/runs/{id}/slices/{slice}",
     tag = "results",
-    params(("id" = String, Path, description = "Run id"), ("slice" = String, Path, description = "`3.npy` or `3.png`")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"), ("slice" = String, Path, description = "`3.npy` or `3.png`", pattern = "^[0-9]{1,9}\\.(npy|png)$")),
     responses(
-        (status = 200, description = "The slice", content_type = "application/octet-stream"),
+        (status = 200, description = "The slice: `.npy` (f32 NumPy array) as application/octet-stream, `.png` as image/png", content(("application/octet-stream"), ("image/png"))),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run or slice", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
     )
@@ -653,7 +718,7 @@ pub async fn run_slice(
     let (k, ext) = slice.split_once('.').ok_or_else(not_found)?;
     let k: usize = k.parse().map_err(|_| not_found())?;
     let (file, ct) = match ext {
-        "npy" => (format!("slice_{k}.npy"), "application/octet-stream"),
+        "npy" => (format!("slice_{k}.npy"), NPY_CONTENT_TYPE),
         "png" => (format!("slice_{k}.png"), "image/png"),
         _ => return Err(not_found()),
     };
@@ -665,9 +730,11 @@ pub async fn run_slice(
     get,
     path = "/v1/runs/{id}/slices/{k}/logpolar.npy",
     tag = "results",
-    params(("id" = String, Path, description = "Run id"), ("k" = usize, Path, description = "Slice index")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"), ("k" = u32, Path, description = "Slice index")),
     responses(
-        (status = 200, description = "The log-polar image", content_type = "application/octet-stream"),
+        (status = 200, description = "The log-polar image (f32 NumPy array)", content_type = "application/octet-stream"),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run or slice (or a Cartesian layout)", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "The run has not ended yet", body = Problem, content_type = "application/problem+json")
     )
@@ -686,7 +753,7 @@ pub async fn run_slice_logpolar(
         &state,
         &id,
         &format!("slice_{k}_logpolar.npy"),
-        "application/octet-stream",
+        NPY_CONTENT_TYPE,
         &asked,
     )
     .await
@@ -698,9 +765,11 @@ pub async fn run_slice_logpolar(
     get,
     path = "/v1/runs/{id}/preview.png",
     tag = "results",
-    params(("id" = String, Path, description = "Run id")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$")),
     responses(
         (status = 200, description = "PNG", content_type = "image/png"),
+        (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run, or nothing to show yet", body = Problem, content_type = "application/problem+json")
     )
 )]
@@ -795,8 +864,10 @@ pub async fn get_scene(State(state): State<AppState>) -> Result<Json<SceneView>,
     request_body(content = Object, description = "A built-in scene name (JSON string) or a scene object"),
     responses(
         (status = 200, description = "The new scene", body = SceneView),
+        (status = 400, description = "`malformed-body`: not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Not a simulated backend", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload-too-large`: the body is larger than `max_body_bytes`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Not a valid scene", body = Problem, content_type = "application/problem+json")
     )
@@ -883,18 +954,21 @@ pub async fn put_scene(
     path = "/metrics",
     tag = "service",
     responses(
-        (status = 200, description = "Prometheus text exposition", content_type = "text/plain"),
+        (status = 200, description = "The Prometheus text format (0.0.4) unless `Accept` prefers OpenMetrics text (1.0.0)", content(("text/plain; version=0.0.4; charset=utf-8"), ("application/openmetrics-text; version=1.0.0; charset=utf-8"))),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn metrics(State(state): State<AppState>) -> Response {
+pub async fn metrics(State(state): State<AppState>, headers: HeaderMap) -> Response {
     state.runs().refresh_metrics();
+    let format = super::metrics::Exposition::for_accept(
+        headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()),
+    );
     (
-        [(
-            header::CONTENT_TYPE,
-            "application/openmetrics-text; version=1.0.0; charset=utf-8",
-        )],
-        state.metrics().encode(),
+        [
+            (header::CONTENT_TYPE, format.content_type()),
+            (header::VARY, "accept"),
+        ],
+        state.metrics().encode_as(format),
     )
         .into_response()
 }

@@ -44,28 +44,36 @@ impl LayoutError {
 }
 
 /// A layout as the user gives it (CLI flags, the run spec, `spec.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+// The schema attributes state the bounds `Layout::new` checks one field at a time (the
+// relations between fields, and the fit on the DMD, are the server's to check).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum LayoutSpec {
     /// Retina-like: any three of the first four fields; the fourth follows.
     Retina {
         /// Rings P of the periphery.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(minimum = 1, maximum = 4096)]
         rings: Option<u32>,
         /// Sectors Q per ring.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(minimum = 3, maximum = 4096)]
         sectors: Option<u32>,
         /// Fovea radius r0 in mm.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         fovea_radius_mm: Option<f64>,
         /// Outer radius of the last ring in mm.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         max_radius_mm: Option<f64>,
         /// Pitch of the square fovea cells in mm (default 0.5).
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         fovea_pitch_mm: Option<f64>,
         /// Projection magnification; default fits the field to the DMD.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         mm_per_mirror: Option<f64>,
         /// Cells are drawn on groups of 4 mirror rows (every row of a group belongs to the
         /// same cells), so frames load with the D4100's LOAD4. Absent: on when every cell
@@ -76,14 +84,18 @@ pub enum LayoutSpec {
     /// Traditional `cols x rows` grid over the square around the field.
     Cartesian {
         /// Columns.
+        #[schema(minimum = 1, maximum = 4096)]
         cols: u32,
         /// Rows.
+        #[schema(minimum = 1, maximum = 4096)]
         rows: u32,
         /// Radius of the field the grid covers, in mm (the grid's half side).
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         max_radius_mm: Option<f64>,
         /// Projection magnification; default fits the field to the DMD.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         mm_per_mirror: Option<f64>,
         /// Cells are drawn on groups of 4 mirror rows (every row of a group belongs to the
         /// same cells), so frames load with the D4100's LOAD4. Absent: on when every cell

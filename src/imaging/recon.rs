@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 pub use super::response::flat_field;
 
 /// Reconstruction methods.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// The paper's correlation GI (Eqs. 15/16), centred.

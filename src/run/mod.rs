@@ -18,6 +18,7 @@ pub mod folder;
 pub mod request;
 pub mod results;
 pub mod rig;
+pub mod schema;
 pub mod simulate;
 pub mod size;
 pub mod spec;

@@ -30,10 +30,10 @@ use std::path::PathBuf;
 pub struct RunRequest {
     /// `{"kind": "retina", "rings": 8, "sectors": 40, "max_radius_mm": 25}` or `{"kind":
     /// "cartesian", "cols": 64, "rows": 64}` (as in `r3dcgi simulate`).
-    #[schema(value_type = Object)]
     pub layout: LayoutSpec,
     /// Patterns per cell (default 0.5).
     #[serde(default = "default_sampling_ratio")]
+    #[schema(exclusive_minimum = 0, maximum = 2_000_000)]
     pub sampling_ratio: f64,
     /// Pattern seed; the simulator's noise seed derives from it (default 1).
     #[serde(default = "default_seed")]
@@ -41,33 +41,38 @@ pub struct RunRequest {
     /// Pattern family: `bernoulli`, `complementary` (each Bernoulli pattern followed by its
     /// complement) or `hadamard` (Walsh-Hadamard rows in sequency order); default `bernoulli`.
     #[serde(default)]
-    #[schema(value_type = String)]
     pub patterns: PatternFamily,
     /// `gi`, `dgi`, `cgls` or `tv` (default `gi`).
     #[serde(default)]
-    #[schema(value_type = String)]
     pub method: Method,
     /// Laser pulses per pattern (default 1).
     #[serde(default = "default_pulses")]
+    #[schema(minimum = 1, maximum = 4_294_967_295_u64, format = "uint32")]
     pub pulses_per_pattern: u32,
     /// Pulse repetition rate in a burst, Hz (default 10000).
     #[serde(default = "default_rate")]
+    #[schema(exclusive_minimum = 0, maximum = 1e7)]
     pub repetition_rate_hz: f64,
     /// Energy per pulse, J (default: the instrument's laser; on hardware, the operator's
     /// declaration, checked against the limit).
     #[serde(default)]
+    #[schema(exclusive_minimum = 0)]
     pub pulse_energy_j: Option<f64>,
     /// Histogram bins (default 1024).
     #[serde(default = "default_bin_count")]
+    #[schema(minimum = 1, maximum = 1_048_576)]
     pub bins: u32,
     /// Bin width, ps (default 100).
     #[serde(default = "default_bin_width_ps")]
+    #[schema(exclusive_minimum = 0, maximum = 1e9)]
     pub bin_width_ps: f64,
     /// Start of bin 0 after the pulse, ns (default 0).
     #[serde(default)]
+    #[schema(minimum = 0)]
     pub offset_ns: f64,
     /// Side of the slice images (default 64).
     #[serde(default = "default_image_size")]
+    #[schema(minimum = 8, maximum = 1024)]
     pub image_size: usize,
     /// Faults injected into the simulated (`engine-panic`) or emulated devices,
     /// `FAULT@PATTERN`.
@@ -78,7 +83,7 @@ pub struct RunRequest {
     /// `detector`, `time_offset_ns`); default: the nominal one. Refused on hardware, whose
     /// true instrument is the rig itself.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<Object>)]
+    #[schema(schema_with = super::schema::true_instrument)]
     pub true_instrument: Option<Instrument>,
     /// The measured calibration the reconstruction uses: a calibration id of the daemon's
     /// store (`GET /v1/calibrations`) or a calibration folder written by `r3dcgi calibrate`;
