@@ -6,8 +6,8 @@
 #
 # Environment (all optional):
 #   SCHEMATHESIS_VERSION   the PyPI version to install (default below; works with Python 3.11)
-#   SCHEMATHESIS_EXAMPLES  most generated cases per operation and phase (default 60)
-#   SCHEMATHESIS_TIMEOUT   seconds the whole fuzzing may take before it counts as failed (240)
+#   SCHEMATHESIS_EXAMPLES  most generated cases per operation and phase (default 100)
+#   SCHEMATHESIS_TIMEOUT   seconds the whole fuzzing may take before it counts as failed (280)
 #   SCHEMATHESIS_SEED      the generator's seed (default 1, so a finding can be reproduced)
 #   R3DCGI_BIN             a built r3dcgi binary (default: cargo build, then target/debug/r3dcgi)
 #   KEEP_REPORT=1          keep the report and the daemon's log (their path is printed)
@@ -17,8 +17,8 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 root="$(pwd)"
 
 version="${SCHEMATHESIS_VERSION:-4.32.5}"
-examples="${SCHEMATHESIS_EXAMPLES:-60}"
-budget="${SCHEMATHESIS_TIMEOUT:-240}"
+examples="${SCHEMATHESIS_EXAMPLES:-100}"
+budget="${SCHEMATHESIS_TIMEOUT:-280}"
 seed="${SCHEMATHESIS_SEED:-1}"
 tmp_root="${TMPDIR:-/tmp}"
 
@@ -104,10 +104,13 @@ for _ in $(seq 1 100); do
 done
 curl -fsS "$base/v1/health" >/dev/null
 
-# Every check, every phase but the stateful one's long tail; bounded per operation and in total.
+# Every check and every phase (examples, coverage, fuzzing, stateful), bounded per operation by
+# --max-examples and in total by `timeout`.
 started=$SECONDS
 status=0
-timeout --kill-after=10 "$budget" "$venv/bin/schemathesis" --config-file .ci/schemathesis.toml run "$base/v1/openapi.json" \
+# From the work directory, so schemathesis's cache (.schemathesis/) is not left in the checkout.
+(cd "$work" && timeout --kill-after=10 "$budget" "$venv/bin/schemathesis" \
+    --config-file "$root/.ci/schemathesis.toml" run "$base/v1/openapi.json" \
     --checks all \
     --header "Authorization: Bearer $token" \
     --max-examples "$examples" \
@@ -115,7 +118,7 @@ timeout --kill-after=10 "$budget" "$venv/bin/schemathesis" --config-file .ci/sch
     --request-timeout 30 \
     --workers 1 \
     --no-color \
-    --report junit --report-dir "$work/report" || status=$?
+    --report junit --report-dir "$work/report") || status=$?
 echo "schemathesis took $((SECONDS - started)) s"
 if [ "$status" -eq 124 ] || [ "$status" -eq 137 ]; then
     echo "error: schemathesis did not finish within $budget s" >&2

@@ -316,6 +316,7 @@ mod tests {
         let m = Metrics::default();
         m.make_safe_total.inc();
         m.device_error("pulser", "timeout");
+        m.set_run_counts(&[("succeeded".to_owned(), 2)]);
         let open = m.encode_as(Exposition::OpenMetrics);
         assert!(open.contains("# TYPE r3dcgi_make_safe counter\n"), "{open}");
         assert!(open.ends_with("# EOF\n"), "{open}");

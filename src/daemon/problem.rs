@@ -33,7 +33,7 @@ pub struct Problem {
     /// The request path the problem is about, when it helps.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instance: Option<String>,
-    /// `invalid-request`: one entry per invalid field.
+    /// `invalid-request`: one entry per invalid field; `invalid-query`: the parameter.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub errors: Option<Vec<FieldError>>,
     /// `instrument-busy`: the run that holds the instrument.

@@ -728,9 +728,9 @@ pub async fn run_slice(
 /// The log-polar image (rings x sectors, f32) of slice `k` of a finished retina run.
 #[utoipa::path(
     get,
-    path = "/v1/runs/{id}/slices/{k}/logpolar.npy",
+    path = "/v1/runs/{id}/slices/{slice}/logpolar.npy",
     tag = "results",
-    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"), ("k" = u32, Path, description = "Slice index")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$"), ("slice" = u32, Path, description = "Slice index")),
     responses(
         (status = 200, description = "The log-polar image (f32 NumPy array)", content_type = "application/octet-stream"),
         (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),

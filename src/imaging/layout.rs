@@ -44,8 +44,10 @@ impl LayoutError {
 }
 
 /// A layout as the user gives it (CLI flags, the run spec, `spec.json`).
-// The schema attributes state the bounds `Layout::new` checks one field at a time (the
-// relations between fields, and the fit on the DMD, are the server's to check).
+// The schema attributes state the bounds `Layout::new` holds each field to: `cols` and `rows`
+// at most the DMD's 768 mirror rows (the square field must fit the DMD's short side, one mirror
+// per cell at least), rings and sectors `MAX_RINGS_OR_SECTORS`. Relations between fields stay
+// the server's to check.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum LayoutSpec {
@@ -84,10 +86,10 @@ pub enum LayoutSpec {
     /// Traditional `cols x rows` grid over the square around the field.
     Cartesian {
         /// Columns.
-        #[schema(minimum = 1, maximum = 4096)]
+        #[schema(minimum = 1, maximum = 768)]
         cols: u32,
         /// Rows.
-        #[schema(minimum = 1, maximum = 4096)]
+        #[schema(minimum = 1, maximum = 768)]
         rows: u32,
         /// Radius of the field the grid covers, in mm (the grid's half side).
         #[serde(default, skip_serializing_if = "Option::is_none")]
