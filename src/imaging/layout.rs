@@ -409,7 +409,9 @@ impl Layout {
                         ),
                     ));
                 }
-                let half = (r0 / pitch).ceil() as i32 + 1;
+                // Saturating: a pitch far finer than the fovea (refused below, as finer than a
+                // mirror) must not overflow on the way there.
+                let half = ((r0 / pitch).ceil() as i32).saturating_add(1);
                 let geometry = Geometry::Retina {
                     rings: p,
                     sectors: q,
@@ -962,6 +964,18 @@ impl PixelCover {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_fovea_pitch_far_finer_than_the_fovea_is_refused_not_an_overflow() {
+        // Found by schemathesis: r0 / pitch beyond i32 overflowed the fovea's half width.
+        let spec: super::LayoutSpec = serde_json::from_value(serde_json::json!({
+            "kind": "retina", "rings": 418, "sectors": 414, "max_radius_mm": 1e7,
+            "fovea_pitch_mm": 1.1754943508222875e-38
+        }))
+        .expect("spec");
+        let e = spec.build().expect_err("refused");
+        assert_eq!(e.parameter, "fovea_pitch_mm", "{e:?}");
+    }
 
     #[test]
     fn a_stored_spec_without_the_snap_field_means_off() {
