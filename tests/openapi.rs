@@ -402,6 +402,12 @@ fn every_numeric_bound_of_the_document_is_the_one_the_server_checks() {
         ],
     );
     assert!(n >= 10, "only {n} calibration bounds checked");
+    // Found by schemathesis: a ratio without an upper bound in the document is refused by the
+    // pattern count, never an overflow.
+    assert!(
+        calibration_request_passes(&json!({"layout": cartesian(), "sampling_ratio": 1e285}))
+            .is_err()
+    );
     assert_eq!(
         cal["dark_frames"]["maximum"],
         json!(calibrations_api::MAX_DARK_FRAMES)

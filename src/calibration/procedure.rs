@@ -43,7 +43,9 @@ impl CalibrationPlan {
         let pair = 2 * hadamard_size(cells) as usize;
         let wanted = sampling_ratio.map_or(pair as f64, |s| s * cells as f64);
         let pairs = (wanted / pair as f64).ceil().max(1.0) as usize;
-        pairs * pair
+        // Saturating: an absurd ratio (1e285) is then refused as too many patterns, not an
+        // overflow.
+        pairs.saturating_mul(pair)
     }
 }
 
