@@ -17,6 +17,7 @@ pub mod limits;
 pub mod metrics;
 pub mod problem;
 pub mod retention;
+pub mod query;
 pub mod runs;
 pub mod runs_api;
 pub mod safety;

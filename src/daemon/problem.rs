@@ -33,7 +33,7 @@ pub struct Problem {
     /// The request path the problem is about, when it helps.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instance: Option<String>,
-    /// `invalid-request`: one entry per invalid field.
+    /// `invalid-request`: one entry per invalid field; `invalid-query`: the parameter.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub errors: Option<Vec<FieldError>>,
     /// `instrument-busy`: the run that holds the instrument.
@@ -101,6 +101,14 @@ pub enum ApiError {
     #[error("the body is not a JSON object: {message}")]
     MalformedBody {
         /// The parser's message.
+        message: String,
+    },
+    /// A query parameter is unknown, repeated, or has a value it does not take.
+    #[error("query parameter `{parameter}`: {message}")]
+    InvalidQuery {
+        /// The parameter.
+        parameter: String,
+        /// What is wrong with it, with the values it takes.
         message: String,
     },
     /// One or more fields are invalid.
@@ -278,6 +286,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => "payload-too-large",
             ApiError::UnsupportedMediaType { .. } => "unsupported-media-type",
             ApiError::MalformedBody { .. } => "malformed-body",
+            ApiError::InvalidQuery { .. } => "invalid-query",
             ApiError::InvalidRequest { .. } => "invalid-request",
             ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "instrument-busy",
             ApiError::InvalidCalibrationId { .. } => "invalid-calibration-id",
@@ -313,6 +322,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::MalformedBody { .. }
+            | ApiError::InvalidQuery { .. }
             | ApiError::InvalidRunId { .. }
             | ApiError::InvalidIdempotencyKey { .. }
             | ApiError::InvalidCalibrationId { .. } => StatusCode::BAD_REQUEST,
@@ -355,6 +365,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } => "Payload too large",
             ApiError::UnsupportedMediaType { .. } => "Unsupported media type",
             ApiError::MalformedBody { .. } => "Malformed body",
+            ApiError::InvalidQuery { .. } => "Invalid query",
             ApiError::InvalidRequest { .. } => "Invalid request",
             ApiError::InstrumentBusy { .. } | ApiError::CalibrationInProgress => "Instrument busy",
             ApiError::InvalidCalibrationId { .. } => "Invalid calibration id",
@@ -403,6 +414,10 @@ impl ApiError {
             instance,
             errors: match self {
                 ApiError::InvalidRequest { errors } => Some(errors.clone()),
+                ApiError::InvalidQuery { parameter, message } => Some(vec![FieldError {
+                    field: parameter.clone(),
+                    message: message.clone(),
+                }]),
                 _ => None,
             },
             active_run: match self {

@@ -44,28 +44,38 @@ impl LayoutError {
 }
 
 /// A layout as the user gives it (CLI flags, the run spec, `spec.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+// The schema attributes state the bounds `Layout::new` holds each field to: `cols` and `rows`
+// at most the DMD's 768 mirror rows (the square field must fit the DMD's short side, one mirror
+// per cell at least), rings and sectors `MAX_RINGS_OR_SECTORS`. Relations between fields stay
+// the server's to check.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum LayoutSpec {
     /// Retina-like: any three of the first four fields; the fourth follows.
     Retina {
         /// Rings P of the periphery.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(minimum = 1, maximum = 4096)]
         rings: Option<u32>,
         /// Sectors Q per ring.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(minimum = 3, maximum = 4096)]
         sectors: Option<u32>,
         /// Fovea radius r0 in mm.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         fovea_radius_mm: Option<f64>,
         /// Outer radius of the last ring in mm.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         max_radius_mm: Option<f64>,
         /// Pitch of the square fovea cells in mm (default 0.5).
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         fovea_pitch_mm: Option<f64>,
         /// Projection magnification; default fits the field to the DMD.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         mm_per_mirror: Option<f64>,
         /// Cells are drawn on groups of 4 mirror rows (every row of a group belongs to the
         /// same cells), so frames load with the D4100's LOAD4. Absent: on when every cell
@@ -76,14 +86,18 @@ pub enum LayoutSpec {
     /// Traditional `cols x rows` grid over the square around the field.
     Cartesian {
         /// Columns.
+        #[schema(minimum = 1, maximum = 768)]
         cols: u32,
         /// Rows.
+        #[schema(minimum = 1, maximum = 768)]
         rows: u32,
         /// Radius of the field the grid covers, in mm (the grid's half side).
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         max_radius_mm: Option<f64>,
         /// Projection magnification; default fits the field to the DMD.
         #[serde(default, skip_serializing_if = "Option::is_none")]
+        #[schema(exclusive_minimum = 0)]
         mm_per_mirror: Option<f64>,
         /// Cells are drawn on groups of 4 mirror rows (every row of a group belongs to the
         /// same cells), so frames load with the D4100's LOAD4. Absent: on when every cell
@@ -395,7 +409,9 @@ impl Layout {
                         ),
                     ));
                 }
-                let half = (r0 / pitch).ceil() as i32 + 1;
+                // Saturating: a pitch far finer than the fovea (refused below, as finer than a
+                // mirror) must not overflow on the way there.
+                let half = ((r0 / pitch).ceil() as i32).saturating_add(1);
                 let geometry = Geometry::Retina {
                     rings: p,
                     sectors: q,
@@ -948,6 +964,18 @@ impl PixelCover {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_fovea_pitch_far_finer_than_the_fovea_is_refused_not_an_overflow() {
+        // Found by schemathesis: r0 / pitch beyond i32 overflowed the fovea's half width.
+        let spec: super::LayoutSpec = serde_json::from_value(serde_json::json!({
+            "kind": "retina", "rings": 418, "sectors": 414, "max_radius_mm": 1e7,
+            "fovea_pitch_mm": 1.1754943508222875e-38
+        }))
+        .expect("spec");
+        let e = spec.build().expect_err("refused");
+        assert_eq!(e.parameter, "fovea_pitch_mm", "{e:?}");
+    }
 
     #[test]
     fn a_stored_spec_without_the_snap_field_means_off() {
