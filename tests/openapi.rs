@@ -315,7 +315,14 @@ fn every_numeric_bound_of_the_document_is_the_one_the_server_checks() {
             b
         }
     };
-    let n = check_bounds(run, &place_top(&base), &run_request_passes, &[]);
+    // A burst must fit the driver's wait (pulses / rate at most an hour), so the count's own
+    // maximum is reached only together with a fast enough rate.
+    let n = check_bounds(
+        run,
+        &place_top(&base),
+        &run_request_passes,
+        &["pulses_per_pattern"],
+    );
     assert!(n >= 12, "only {n} bounds checked");
 
     // Each layout kind's own fields, in a layout that is otherwise valid.

@@ -366,6 +366,7 @@ fn parse_patch(value: &serde_json::Value) -> Result<RunPatch, Vec<FieldError>> {
         (status = 400, description = "Not a run id, or a malformed body", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload-too-large`: the body is larger than `max_body_bytes`", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "The body is not application/json", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid fields (unknown, duplicated, or `kept` not a boolean), one entry each in `errors`", body = Problem, content_type = "application/problem+json")
     )
