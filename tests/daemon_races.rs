@@ -28,7 +28,7 @@ fn realistic(dir: &std::path::Path) -> r3dcgi::daemon::Config {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn concurrent_previews_during_a_run_are_all_pngs_or_a_documented_404() {
+async fn concurrent_previews_during_a_run_are_all_pngs() {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = Daemon::start(realistic(dir.path())).await;
     let id = d.post_run(&long_run()).await;
@@ -77,13 +77,6 @@ async fn concurrent_previews_during_a_run_are_all_pngs_or_a_documented_404() {
     let mut answers = Vec::new();
     for t in tasks {
         let seen = t.await.expect("client task");
-        // Nothing to show happens only before the first histogram: never after a preview.
-        if let Some(first_png) = seen.iter().position(|(s, _, _)| *s == 200) {
-            assert!(
-                seen[first_png..].iter().all(|(s, _, _)| *s != 404),
-                "a 404 after a preview was shown"
-            );
-        }
         answers.extend(seen);
     }
     let mut by_status: BTreeMap<String, usize> = BTreeMap::new();
@@ -105,11 +98,8 @@ async fn concurrent_previews_during_a_run_are_all_pngs_or_a_documented_404() {
                 assert_eq!(ct, "image/png");
                 assert!(note.is_empty(), "{note}");
             }
-            // Before the first histogram is stored there is nothing to show.
-            404 => {
-                assert_eq!(ct, "application/problem+json");
-                assert!(note.contains("result-not-found"), "{note}");
-            }
+            // Before the first histogram is stored the preview is the empty depth map, so
+            // nothing but a PNG is ever right.
             _ => panic!("preview answered {status}: {note}"),
         }
     }

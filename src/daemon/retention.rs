@@ -275,7 +275,7 @@ fn storage_error(e: StorageError) -> ApiError {
     delete,
     path = "/v1/runs/{id}",
     tag = "runs",
-    params(("id" = String, Path, description = "Run id")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$")),
     responses(
         (status = 204, description = "Deleted: the folder and the catalogue row are gone"),
         (status = 400, description = "Not a run id", body = Problem, content_type = "application/problem+json"),
@@ -359,7 +359,7 @@ fn parse_patch(value: &serde_json::Value) -> Result<RunPatch, Vec<FieldError>> {
     patch,
     path = "/v1/runs/{id}",
     tag = "runs",
-    params(("id" = String, Path, description = "Run id")),
+    params(("id" = String, Path, description = "Run id", pattern = "^r-[A-Za-z0-9-]{1,62}$")),
     request_body = RunPatch,
     responses(
         (status = 200, description = "The run, with `kept` as set", body = RunView),

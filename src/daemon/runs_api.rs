@@ -844,22 +844,35 @@ pub async fn run_slice_logpolar(
         (status = 200, description = "PNG", content_type = "image/png"),
         (status = 400, description = "`invalid-run-id`: not a run id", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or invalid bearer token", body = Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run, or nothing to show yet", body = Problem, content_type = "application/problem+json")
+        (status = 404, description = "`run-not-found`: no such run", body = Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn run_preview(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    load_view(&state, &id)?;
+    let view = load_view(&state, &id)?;
     let png = |bytes: Bytes| ([(header::CONTENT_TYPE, "image/png")], bytes).into_response();
-    let nothing_yet = |id: String| ApiError::ResultNotFound {
-        id,
-        name: "preview.png".into(),
+    // Before any pattern is stored the preview is the empty depth map at the run's image size:
+    // a page's <img> and a polling script get an image from the moment the run exists, and the
+    // resource a POST created is never "not found".
+    let side = view
+        .request
+        .get("image_size")
+        .and_then(serde_json::Value::as_u64)
+        .and_then(|n| usize::try_from(n).ok())
+        .filter(|n| (1..=4096).contains(n))
+        .unwrap_or(crate::run::DEFAULT_IMAGE_SIZE);
+    let blank = || {
+        crate::render::encode_depth_png(&vec![None; side * side], side)
+            .map(|b| png(Bytes::from(b)))
+            .map_err(|e| ApiError::Internal {
+                message: e.to_string(),
+            })
     };
     match state.runs().preview(&id).await {
         LivePreview::Png(bytes) => return Ok(png(bytes)),
-        LivePreview::NoDataYet => return Err(nothing_yet(id)),
+        LivePreview::NoDataYet => return blank(),
         LivePreview::Failed(message) => return Err(ApiError::Internal { message }),
         LivePreview::NotActive => {}
     }
@@ -867,11 +880,12 @@ pub async fn run_preview(
     // the active slot only after it is recorded ended with its results written.
     let view = load_view(&state, &id)?;
     if !view.state.is_terminal() {
-        return Err(nothing_yet(id));
+        return blank();
     }
     match tokio::fs::read(state.runs().run_dir(&id).join("depth.png")).await {
         Ok(bytes) => Ok(png(Bytes::from(bytes))),
-        Err(_) => Err(nothing_yet(id)),
+        // A run that ended before anything could be reconstructed has no depth map.
+        Err(_) => blank(),
     }
 }
 
