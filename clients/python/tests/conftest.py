@@ -93,13 +93,17 @@ max_bins = 4096
 """
 
 
-def start_daemon(tmp: Path, timing: str) -> Daemon:
-    """Starts ``r3dcgi serve --backend sim`` and waits (bounded) until it answers its health."""
+def start_daemon(tmp: Path, timing: str, data_files: dict[str, bytes] | None = None) -> Daemon:
+    """Starts ``r3dcgi serve --backend sim`` and waits (bounded) until it answers its health.
+
+    ``data_files`` are written into the data directory first (a test's starting state)."""
     binary = daemon_binary()
     port = free_port()
     token = new_token()
     data_dir = tmp / "data"
     data_dir.mkdir()
+    for name, content in (data_files or {}).items():
+        (data_dir / name).write_bytes(content)
     config = tmp / "r3dcgi.toml"
     config.write_text(CONFIG)
     log = tmp / "daemon.log"
@@ -167,6 +171,15 @@ def slow_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
     d = start_daemon(tmp_path_factory.mktemp("slow"), "realistic")
     yield d
     stop_daemon(d)
+
+
+def wait_until_running(run: r3dcgi.Run, timeout: float = RUN_DEADLINE_S) -> None:
+    """Waits (bounded) until a run has stored its first pattern."""
+    deadline = time.monotonic() + timeout
+    while run.refresh().progress.done == 0 and not run.ended:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"run {run.id} did not start in {timeout} s")
+        time.sleep(0.05)
 
 
 def settle(client: r3dcgi.Client) -> None:
