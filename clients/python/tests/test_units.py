@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import importlib.resources
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -63,11 +61,11 @@ def test_the_package_is_typed() -> None:
     assert importlib.resources.files("r3dcgi").joinpath("py.typed").is_file()
 
 
-@pytest.mark.skipif(shutil.which("mypy") is None and not Path(sys.prefix, "bin", "mypy").exists(), reason="no mypy")
 def test_mypy_strict_passes() -> None:
-    package = Path(r3dcgi.__file__).parent
+    pytest.importorskip("mypy")
+    # As a package (-p), so mypy checks it where it is installed, the way a user's mypy sees it.
     done = subprocess.run(
-        [sys.executable, "-m", "mypy", "--strict", "--ignore-missing-imports", str(package)],
+        [sys.executable, "-m", "mypy", "--strict", "--ignore-missing-imports", "-p", "r3dcgi"],
         capture_output=True,
         text=True,
         timeout=300,
