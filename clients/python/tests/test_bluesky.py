@@ -165,3 +165,7 @@ def test_abort_cancels_the_run(RE: RunEngine, slow_daemon: Daemon, slow_client: 
     last = slow_client.runs(limit=1)[0].wait(timeout=60, progress=False)
     assert last.state == "cancelled"
     assert slow_client.runs(state="running") == []
+    # The daemon made the rig safe when the cancelled run ended.
+    assert last.summary is not None
+    assert last.summary["safety"]["laser_disarmed"] is True
+    assert last.summary["safety"]["dmd_parked"] is True

@@ -175,3 +175,16 @@ def test_unknown_run_field_is_refused_before_sending(client: r3dcgi.Client) -> N
         client.start_run({"cols": 4, "rows": 4})
     with pytest.raises(TypeError, match="colls"):
         r3dcgi.cartesian(4, 4, colls=5)
+
+
+def test_wait_draws_a_bar_only_in_a_terminal(
+    client: r3dcgi.Client, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("tqdm")
+    run = client.start_run(SMALL, sampling_ratio=0.5)
+    run.wait(timeout=RUN_DEADLINE_S)
+    assert capsys.readouterr().err == ""  # not a terminal: no bar in logs
+    monkeypatch.setattr("sys.stderr.isatty", lambda: True)
+    run = client.start_run(SMALL, sampling_ratio=0.5)
+    run.wait(timeout=RUN_DEADLINE_S)
+    assert f"{run.id}" in capsys.readouterr().err and run.state == "succeeded"

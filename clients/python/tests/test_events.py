@@ -70,3 +70,11 @@ def test_events_give_up_after_repeated_failures() -> None:
 def test_events_of_an_unknown_run_raise(client: r3dcgi.Client) -> None:
     with pytest.raises(r3dcgi.NotFoundError):
         list(client.events("r-20000101T000000Z-000000"))
+
+
+def test_events_have_a_deadline(slow_client: r3dcgi.Client) -> None:
+    run = slow_client.start_run(SLOW, sampling_ratio=50.0, pulses_per_pattern=10)
+    with pytest.raises(r3dcgi.WaitTimeout):
+        for _ in run.events(timeout=1.0):
+            pass
+    run.cancel()

@@ -290,6 +290,10 @@ class Client:
                         yield event
                         if _is_last_event(event):
                             return
+                        if deadline is not None and time.monotonic() >= deadline:
+                            raise WaitTimeout(
+                                f"the events of run {run_id} did not end in {timeout} s"
+                            )
             except ProblemError:
                 raise
             except httpx.HTTPError as e:
