@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs the Python client with its test extras in a fresh virtual environment and runs its
-# tests against real daemons (the tests start `r3dcgi serve --backend sim` themselves).
+# tests against real daemons (the tests start `r3dcgi serve --backend sim` themselves), after
+# ruff's lint and format checks of the package, its tests and examples/python.
 #
 #   bash clients/python/ci.sh                          # builds target/debug/r3dcgi if needed
 #   R3DCGI_BIN=target/release/r3dcgi bash clients/python/ci.sh
@@ -30,4 +31,7 @@ fi
 # Not editable: the tests then see the package as a user's pip install gives it (py.typed included).
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "$here[test]"
 cd "$here"
+# Lint and format first: a quick failure before the daemons start.
+"$venv/bin/ruff" check --no-cache src tests ../../examples/python
+"$venv/bin/ruff" format --check --no-cache src tests ../../examples/python
 "$venv/bin/python" -m pytest -q -p no:cacheprovider "$@"

@@ -40,8 +40,10 @@ def main() -> None:
             data = doc["data"]
             n = data["det-slices"]
             depths = ", ".join(f"{d:.2f}" for d in np.asarray(data["det-slice_depth"])[:n])
-            print(f"{data['det-run_id']}: {n} slices at {depths} m, "
-                  f"{data['det-patterns']} patterns in {data['det-acquisition_time']:.2f} s")
+            print(
+                f"{data['det-run_id']}: {n} slices at {depths} m, "
+                f"{data['det-patterns']} patterns in {data['det-acquisition_time']:.2f} s"
+            )
 
     RE(count([det], num=args.num), show)
 

@@ -50,7 +50,9 @@ def main() -> None:
             values = [s["snr_db"] for s in summary.get("slices", []) if s.get("snr_db") is not None]
             snr.append(statistics.fmean(values) if values else math.nan)
             seconds.append(float(summary.get("timings", {}).get("simulate_s", math.nan)))
-            print(f"ratio {ratio:g}: {run.id}  snr {snr[-1]:.1f} dB  acquisition {seconds[-1]:.2f} s")
+            print(
+                f"ratio {ratio:g}: {run.id}  snr {snr[-1]:.1f} dB  acquisition {seconds[-1]:.2f} s"
+            )
 
     fig, left = plt.subplots(figsize=(7, 4.5))
     left.plot(ratios, snr, "o-", color="tab:blue")
@@ -60,7 +62,9 @@ def main() -> None:
     right = left.twinx()
     right.plot(ratios, seconds, "s--", color="tab:orange")
     right.set_ylabel("acquisition time (s)", color="tab:orange")
-    left.set_title(f"{args.method}, {args.cells} x {args.cells} cells, {args.pulses} pulses per pattern")
+    left.set_title(
+        f"{args.method}, {args.cells} x {args.cells} cells, {args.pulses} pulses per pattern"
+    )
     fig.tight_layout()
     fig.savefig(args.out, dpi=120)
     print(f"wrote {args.out}")

@@ -14,9 +14,9 @@ import socket
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import httpx
 import pytest
@@ -90,6 +90,11 @@ max_pulses_per_pattern = 1000
 [limits]
 max_patterns_per_run = 200000
 max_bins = 4096
+
+# The tests' runs are a few MB; the default reserve (256 MiB) would make them depend on how
+# full the machine's disk is.
+[storage]
+reserve_bytes = 16777216
 """
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,8 +19,8 @@ from bluesky.utils import RunEngineInterrupted  # noqa: E402
 from ophyd_async.core import NotConnectedError, init_devices  # noqa: E402
 
 import r3dcgi  # noqa: E402
-from r3dcgi.bluesky import MAX_SLICES, R3dcgiDetector  # noqa: E402
 from conftest import Daemon, free_port, wait_until_running  # noqa: E402
+from r3dcgi.bluesky import MAX_SLICES, R3dcgiDetector  # noqa: E402
 
 
 @pytest.fixture
@@ -36,11 +37,16 @@ def collect(RE: RunEngine) -> dict[str, list[dict[str, Any]]]:
     return docs
 
 
-def test_count_runs_three_acquisitions(RE: RunEngine, daemon: Daemon, client: r3dcgi.Client) -> None:
+def test_count_runs_three_acquisitions(
+    RE: RunEngine, daemon: Daemon, client: r3dcgi.Client
+) -> None:
     with init_devices():
         det = R3dcgiDetector(
-            daemon.url, token=daemon.token, layout={"kind": "cartesian", "cols": 16, "rows": 16},
-            sampling_ratio=1.0, method="dgi",
+            daemon.url,
+            token=daemon.token,
+            layout={"kind": "cartesian", "cols": 16, "rows": 16},
+            sampling_ratio=1.0,
+            method="dgi",
         )
     assert det.name == "det"
     docs = collect(RE)
@@ -77,9 +83,13 @@ def test_count_runs_three_acquisitions(RE: RunEngine, daemon: Daemon, client: r3
     assert data["det-patterns"] == 256
 
 
-def test_configuration_signals_change_the_run(RE: RunEngine, daemon: Daemon, client: r3dcgi.Client) -> None:
+def test_configuration_signals_change_the_run(
+    RE: RunEngine, daemon: Daemon, client: r3dcgi.Client
+) -> None:
     with init_devices():
-        det = R3dcgiDetector(daemon.url, token=daemon.token, layout={"kind": "cartesian", "cols": 8, "rows": 8})
+        det = R3dcgiDetector(
+            daemon.url, token=daemon.token, layout={"kind": "cartesian", "cols": 8, "rows": 8}
+        )
 
     def plan() -> Any:
         from bluesky import plan_stubs as bps
@@ -112,8 +122,10 @@ def test_pause_cancels_the_run_and_resume_acquires_again(
 ) -> None:
     with init_devices():
         det = R3dcgiDetector(
-            slow_daemon.url, token=slow_daemon.token,
-            layout={"kind": "cartesian", "cols": 8, "rows": 8}, sampling_ratio=6.0,
+            slow_daemon.url,
+            token=slow_daemon.token,
+            layout={"kind": "cartesian", "cols": 8, "rows": 8},
+            sampling_ratio=6.0,
             pulses_per_pattern=10,
         )
     docs = collect(RE)
@@ -147,11 +159,15 @@ def _pause_when_running(RE: RunEngine, client: r3dcgi.Client) -> None:
         time.sleep(0.05)
 
 
-def test_abort_cancels_the_run(RE: RunEngine, slow_daemon: Daemon, slow_client: r3dcgi.Client) -> None:
+def test_abort_cancels_the_run(
+    RE: RunEngine, slow_daemon: Daemon, slow_client: r3dcgi.Client
+) -> None:
     with init_devices():
         det = R3dcgiDetector(
-            slow_daemon.url, token=slow_daemon.token,
-            layout={"kind": "cartesian", "cols": 8, "rows": 8}, sampling_ratio=50.0,
+            slow_daemon.url,
+            token=slow_daemon.token,
+            layout={"kind": "cartesian", "cols": 8, "rows": 8},
+            sampling_ratio=50.0,
             pulses_per_pattern=10,
         )
     pauser = threading.Thread(target=_pause_when_running, args=(RE, slow_client))

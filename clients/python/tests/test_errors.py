@@ -116,7 +116,9 @@ def test_unsafe_latch_refuses_runs_until_acknowledged(tmp_path: Path) -> None:
             assert ack["laser_disarmed"] is True
             assert ack["cleared"]["source"] == "unreadable-latch-file"
             assert c.ready()["ready"] is True
-            run = c.start_run(SMALL, sampling_ratio=0.5).wait(timeout=RUN_DEADLINE_S, progress=False)
+            run = c.start_run(SMALL, sampling_ratio=0.5).wait(
+                timeout=RUN_DEADLINE_S, progress=False
+            )
             assert run.state == "succeeded"
     finally:
         stop_daemon(d)

@@ -35,7 +35,9 @@ def test_events_of_an_ended_run_are_one_snapshot(client: r3dcgi.Client) -> None:
     assert events[0].state == "succeeded"
 
 
-def test_events_resume_after_a_dropped_connection(slow_daemon: Daemon, slow_client: r3dcgi.Client) -> None:
+def test_events_resume_after_a_dropped_connection(
+    slow_daemon: Daemon, slow_client: r3dcgi.Client
+) -> None:
     port = int(slow_daemon.url.rsplit(":", 1)[1])
     proxy = CuttingProxy(port, cut_after=3)
     try:

@@ -32,7 +32,9 @@ def run_example(daemon: Daemon, script: str, *args: str) -> str:
 def test_sampling_sweep(daemon: Daemon, client: r3dcgi.Client, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     out = tmp_path / "sweep.png"
-    text = run_example(daemon, "sampling_sweep.py", "--ratios", "0.5,1", "--cells", "16", "--out", str(out))
+    text = run_example(
+        daemon, "sampling_sweep.py", "--ratios", "0.5,1", "--cells", "16", "--out", str(out)
+    )
     assert text.count(" dB ") == 2
     assert out.read_bytes().startswith(b"\x89PNG")
 
@@ -40,5 +42,5 @@ def test_sampling_sweep(daemon: Daemon, client: r3dcgi.Client, tmp_path: Path) -
 def test_bluesky_count(daemon: Daemon, client: r3dcgi.Client) -> None:
     pytest.importorskip("ophyd_async")
     text = run_example(daemon, "bluesky_count.py", "--num", "2")
-    lines = [l for l in text.splitlines() if l.startswith("r-")]
-    assert len(lines) == 2 and all("slices at" in l for l in lines)
+    lines = [line for line in text.splitlines() if line.startswith("r-")]
+    assert len(lines) == 2 and all("slices at" in line for line in lines)

@@ -9,14 +9,13 @@ from __future__ import annotations
 import json
 import types
 import typing
-from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import pytest
 
 import r3dcgi
-from r3dcgi import _request
 from conftest import REPO_ROOT, Daemon
+from r3dcgi import _request
 
 COMMITTED = REPO_ROOT / "openapi.json"
 

@@ -38,7 +38,13 @@ def test_sse_reader_dispatches_at_blank_lines() -> None:
 def test_problem_kinds_map_to_their_classes() -> None:
     def err(kind: str, status: int, **more: object) -> r3dcgi.ProblemError:
         return problem_error(
-            {"type": f"urn:r3dcgi:problem:{kind}", "title": "t", "status": status, "detail": "d", **more}
+            {
+                "type": f"urn:r3dcgi:problem:{kind}",
+                "title": "t",
+                "status": status,
+                "detail": "d",
+                **more,
+            }
         )
 
     assert type(err("instrument-busy", 409, active_run="r-1")) is r3dcgi.BusyError

@@ -8,15 +8,23 @@ import os
 import sys
 import time
 import urllib.parse
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping, TypeVar, cast
+from typing import Any, TypeVar, cast
 
 import httpx
 import numpy as np
 import numpy.typing as npt
 
-from ._errors import NotFoundError, ProblemError, ProtocolError, TransportError, WaitTimeout, problem_error
+from ._errors import (
+    NotFoundError,
+    ProblemError,
+    ProtocolError,
+    TransportError,
+    WaitTimeout,
+    problem_error,
+)
 from ._request import FINAL_STATES, RUN_STATES, Layout, Method, build_run_request
 from ._sse import Event, parse_events
 

@@ -8,8 +8,9 @@ Every ``application/problem+json`` answer of the daemon (RFC 9457) becomes a
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 #: The daemon's problem types are ``urn:r3dcgi:problem:<kind>``.
 PROBLEM_TYPE_PREFIX = "urn:r3dcgi:problem:"
@@ -178,9 +179,7 @@ _BY_KIND: dict[str, type[ProblemError]] = {
 }
 
 
-def problem_error(
-    problem: Mapping[str, Any], *, method: str = "", url: str = ""
-) -> ProblemError:
+def problem_error(problem: Mapping[str, Any], *, method: str = "", url: str = "") -> ProblemError:
     """The exception for a problem document: by its kind, else by its status class."""
     kind = str(problem.get("type", ""))
     if kind.startswith(PROBLEM_TYPE_PREFIX):

@@ -7,7 +7,8 @@ daemon adds or renames shows up as a failing test rather than as a silently igno
 
 from __future__ import annotations
 
-from typing import Any, Literal, Mapping, TypedDict, get_args
+from collections.abc import Mapping
+from typing import Any, Literal, TypedDict, get_args
 
 #: Reconstruction methods (the schema's ``Method`` enum).
 Method = Literal["gi", "dgi", "cgls", "tv"]
@@ -114,7 +115,9 @@ def _layout(kind: str, given: Mapping[str, Any]) -> dict[str, Any]:
     return layout
 
 
-def build_run_request(layout: Layout | Mapping[str, Any], fields: Mapping[str, Any]) -> dict[str, Any]:
+def build_run_request(
+    layout: Layout | Mapping[str, Any], fields: Mapping[str, Any]
+) -> dict[str, Any]:
     """The JSON body of a run: ``None`` values are left out (the daemon's default applies),
     and a field the daemon does not take is refused here, before anything is sent."""
     unknown = sorted(set(fields) - RUN_REQUEST_FIELDS)
