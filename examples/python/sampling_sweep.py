@@ -5,7 +5,8 @@
 
 Each point is one run (Cartesian 32 x 32 by default). SNR is the mean over the run's slices
 that the simulator could compare with the scene's truth; acquisition time is the summary's
-``timings.simulate_s``. Needs ``pip install "./clients/python[examples]"``.
+``timings.simulate_s`` (with ``--sim-timing fast`` that is CPU time; ``realistic`` gives the
+rig's time). Needs ``pip install "./clients/python[examples]"``.
 """
 
 from __future__ import annotations

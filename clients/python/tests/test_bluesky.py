@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,12 +16,12 @@ pytest.importorskip("bluesky")
 
 from bluesky import RunEngine  # noqa: E402
 from bluesky.plans import count  # noqa: E402
-from bluesky.utils import RunEngineInterrupted  # noqa: E402
+from bluesky.utils import FailedStatus, RunEngineInterrupted  # noqa: E402
 from ophyd_async.core import NotConnectedError, init_devices  # noqa: E402
 
 import r3dcgi  # noqa: E402
-from conftest import Daemon, free_port, wait_until_running  # noqa: E402
-from r3dcgi.bluesky import MAX_SLICES, R3dcgiDetector  # noqa: E402
+from conftest import Daemon, free_port, start_daemon, stop_daemon, wait_until_running  # noqa: E402
+from r3dcgi.bluesky import MAX_SLICES, NotReadyError, R3dcgiDetector  # noqa: E402
 
 
 @pytest.fixture
@@ -185,3 +186,20 @@ def test_abort_cancels_the_run(
     assert last.summary is not None
     assert last.summary["safety"]["laser_disarmed"] is True
     assert last.summary["safety"]["dmd_parked"] is True
+
+
+def test_a_daemon_that_is_not_ready_refuses_the_plan_at_stage(
+    RE: RunEngine, tmp_path: Path
+) -> None:
+    d = start_daemon(tmp_path, "fast", {"safety-latch.json": b"{not json"})
+    try:
+        with init_devices():
+            det = R3dcgiDetector(d.url, token=d.token)
+        with pytest.raises(FailedStatus) as e:
+            RE(count([det], num=1))
+        assert isinstance(e.value.__cause__, NotReadyError)
+        assert "safety: latched unsafe" in str(e.value.__cause__)
+        with d.client() as c:
+            assert c.runs() == []
+    finally:
+        stop_daemon(d)

@@ -66,6 +66,10 @@ class AcquisitionFailed(R3dcgiError):
     """A run of the detector ended other than ``succeeded``."""
 
 
+class NotReadyError(R3dcgiError):
+    """The daemon cannot take runs now (``GET /v1/ready`` says why)."""
+
+
 class _DaemonConnector(DeviceConnector):
     """Connects the soft signals, then makes sure the daemon answers and takes the token."""
 
@@ -243,6 +247,22 @@ class R3dcgiDetector(StandardReadable, Triggerable, Stoppable, Pausable):
 
     async def resume(self) -> None:
         """Nothing to restore: the plan repeats the acquisition from its checkpoint."""
+
+    @AsyncStatus.wrap
+    async def stage(self) -> None:
+        """Start of the plan: refuse it at once, with the daemon's reasons, when the daemon
+        cannot take runs (latched unsafe, storage, backend), rather than at the first trigger."""
+        ready = await asyncio.to_thread(self.client.ready)
+        if not ready.get("ready"):
+            failing = [
+                f"{name}: {check.get('detail')}"
+                for name, check in ready.items()
+                if isinstance(check, dict) and check.get("ok") is False
+            ]
+            raise NotReadyError(
+                f"r3dcgi daemon at {self.client.url} is not ready: " + "; ".join(failing)
+            )
+        await super().stage()
 
     @AsyncStatus.wrap
     async def unstage(self) -> None:
