@@ -32,6 +32,6 @@ fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "$here[test]"
 cd "$here"
 # Lint and format first: a quick failure before the daemons start.
-"$venv/bin/ruff" check --no-cache src tests ../../examples/python
-"$venv/bin/ruff" format --check --no-cache src tests ../../examples/python
+"$venv/bin/ruff" check --no-cache --config pyproject.toml src tests ../../examples/python
+"$venv/bin/ruff" format --check --no-cache --config pyproject.toml src tests ../../examples/python
 "$venv/bin/python" -m pytest -q -p no:cacheprovider "$@"

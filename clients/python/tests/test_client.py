@@ -188,3 +188,13 @@ def test_wait_draws_a_bar_only_in_a_terminal(
     run = client.start_run(SMALL, sampling_ratio=0.5)
     run.wait(timeout=RUN_DEADLINE_S)
     assert f"{run.id}" in capsys.readouterr().err and run.state == "succeeded"
+
+
+def test_a_failed_run_says_why(client: r3dcgi.Client) -> None:
+    run = client.start_run(SMALL, sampling_ratio=1.0, inject=["engine-panic@5"])
+    run.wait(timeout=RUN_DEADLINE_S, progress=False)
+    assert run.state == "failed"
+    assert run.error is not None and run.error.get("message")
+    assert run.request["inject"] == ["engine-panic@5"]
+    events = list(run.events(timeout=RUN_DEADLINE_S))
+    assert events[-1].state == "failed"
